@@ -1,0 +1,114 @@
+"""Rollout logic without Ray: a worker steps a batch of environments with the latent-conditioned
+policy and returns :class:`common.trajectory.Rollout` records.
+
+The worker runs the small MLPs in numpy from published weights (no torch needed to act). Each
+episode gets one z for its whole length: the worker draws an expert window index and
+epsilon ~ N(0, I), and sets z = mu(window) + sigma(window) * epsilon with its copy of the encoder.
+Episodes continue across calls to :meth:`RolloutWorker.rollout`, as in standard PPO.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.envs import KinematicSpec, KinematicVecEnv
+from common.networks import NumpyActorModel
+from common.trajectory import Rollout
+from learner.sampler import ExpertArrays
+
+
+class RolloutWorker:
+    def __init__(self, *, spec: KinematicSpec, expert: ExpertArrays, num_envs: int, latent_dim: int,
+                 actor_index: int, seed: int) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs={num_envs} must be >= 1")
+        self.spec, self.expert = spec, expert
+        self.num_envs, self.latent_dim, self.actor_index = num_envs, latent_dim, actor_index
+        self.seed = seed
+        self.rng = np.random.default_rng([seed, actor_index])
+        self.env = KinematicVecEnv(spec, num_envs, self.rng)
+        self.model: NumpyActorModel | None = None
+        self.version = -1
+        self._obs: np.ndarray | None = None
+        self._win = np.zeros(num_envs, dtype=np.int64)
+        self._eps = np.zeros((num_envs, latent_dim), dtype=np.float32)
+        self._z = np.zeros((num_envs, latent_dim), dtype=np.float32)
+        self._ep_len = np.zeros(num_envs, dtype=np.int64)
+
+    def set_weights(self, weights: dict[str, np.ndarray], version: int) -> None:
+        self.model = NumpyActorModel(weights, obs_dim=self.spec.obs_dim, act_dim=self.spec.act_dim,
+                                     latent_dim=self.latent_dim, window=self.expert.window)
+        self.version = int(version)
+
+    def reseed(self, seed_words: list[int]) -> None:
+        """Replace the rollout generator (sync mode derives one per version and actor)."""
+        self.rng = np.random.default_rng(seed_words)
+        self.env.rng = self.rng
+
+    def _new_latents(self, mask: np.ndarray) -> None:
+        k = int(mask.sum())
+        if k == 0:
+            return
+        win = self.rng.integers(0, self.expert.num_windows, size=k)
+        eps = self.rng.standard_normal((k, self.latent_dim)).astype(np.float32)
+        mu, logvar = self.model.encode(self.expert.window_features(win))
+        self._win[mask], self._eps[mask] = win, eps
+        self._z[mask] = mu + np.exp(0.5 * logvar) * eps
+
+    def rollout(self, horizon: int) -> Rollout:
+        if self.model is None:
+            raise RuntimeError("RolloutWorker.rollout called before set_weights")
+        B = self.num_envs
+        if self._obs is None:
+            self._obs = self.env.reset()
+            self._new_latents(np.ones(B, dtype=bool))
+        else:
+            # weights changed since the episode's z was drawn: keep (window, eps), recompute z
+            mu, logvar = self.model.encode(self.expert.window_features(self._win))
+            self._z = (mu + np.exp(0.5 * logvar) * self._eps).astype(np.float32)
+        od, ad = self.spec.obs_dim, self.spec.act_dim
+        obs = np.empty((horizon, B, od), np.float32)
+        acts = np.empty((horizon, B, ad), np.float32)
+        logp = np.empty((horizon, B), np.float32)
+        dones = np.empty((horizon, B), bool)
+        wins = np.empty((horizon, B), np.int64)
+        epss = np.empty((horizon, B, self.latent_dim), np.float32)
+        ended: list[tuple[int, int]] = []   # (env, length)
+        for t in range(horizon):
+            obs[t], wins[t], epss[t] = self._obs, self._win, self._eps
+            a, lp = self.model.act(self._obs, self._z, self.rng)
+            acts[t], logp[t] = a, lp
+            nxt, done = self.env.step(a)
+            dones[t] = done
+            self._ep_len += 1
+            if done.any():
+                ended.extend(zip(np.flatnonzero(done).tolist(), self._ep_len[done].tolist()))
+                self._ep_len[done] = 0
+                nxt = self.env.reset(mask=done)
+                self._new_latents(done)
+            self._obs = nxt
+        self._last_ended = ended
+        return Rollout(actor=self.actor_index, version=self.version, obs=obs, actions=acts, logp=logp,
+                       dones=dones, window_idx=wins, eps=epss, last_obs=self._obs.copy(),
+                       episode_lengths=np.asarray([n for _, n in ended], dtype=np.int64))
+
+    def rollout_split(self, horizon: int, parts: int) -> list[Rollout]:
+        """One rollout of all envs, returned as ``parts`` records of num_envs/parts envs each,
+        numbered as actors ``actor_index .. actor_index+parts-1``.
+
+        The inline runtime steps every actor's environments in one batch this way (far fewer
+        Python calls); each part is exactly what a separate worker with those envs returns.
+        """
+        if self.num_envs % parts:
+            raise ValueError(f"num_envs={self.num_envs} is not divisible by parts={parts}")
+        r = self.rollout(horizon)
+        k = self.num_envs // parts
+        out = []
+        for p in range(parts):
+            sl = slice(p * k, (p + 1) * k)
+            lens = [n for e, n in self._last_ended if sl.start <= e < sl.stop]
+            out.append(Rollout(actor=self.actor_index + p, version=r.version, obs=r.obs[:, sl],
+                               actions=r.actions[:, sl], logp=r.logp[:, sl], dones=r.dones[:, sl],
+                               window_idx=r.window_idx[:, sl], eps=r.eps[:, sl], last_obs=r.last_obs[sl],
+                               episode_lengths=np.asarray(lens, dtype=np.int64)))
+        return out

@@ -1,0 +1,246 @@
+"""The one typed training configuration of mmgail.
+
+Defaults follow the paper's appendix A (PPO hyperparameters of Table A.3, the loss weights
+beta=0.005, lambda_H=0.001, lambda_1=1.0, lambda_2=0.5, latent dimension 2) and DESIGN.md.
+
+A config is frozen: it is built once (defaults, then a TOML file, then ``--set key=value``
+overrides), validated as a whole, and never changed while a run goes on. Unknown keys and bad
+values raise :class:`ConfigError` naming the key and what is allowed, before anything starts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+
+class ConfigError(ValueError):
+    """A configuration key or value a user gave is not acceptable."""
+
+
+def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
+       choices: tuple[str, ...] | None = None, lo_open: bool = False) -> Any:
+    meta = {"doc": doc, "lo": lo, "hi": hi, "choices": choices, "lo_open": lo_open}
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    # --- data and environment -------------------------------------------------------------
+    env: str = _f("circle", "Task: 'circle', 'traffic', or a path to a demonstrations .npz file.")
+    demos_per_mode: int = _f(1024, "Expert demonstrations generated per mode (built-in tasks).", lo=1)
+    demo_seed: int = _f(0, "Seed of the generated training expert set (built-in tasks).", lo=0)
+    heldout_seed: int = _f(1_000_003, "Seed of the generated held-out expert set used only by evaluation.", lo=0)
+    heldout_fraction: float = _f(
+        0.1, "Share of a user's .npz trajectories kept out of training for evaluation.", lo=0.0, hi=0.5)
+    max_steps: int = _f(0, "Episode length cap for a user's demos; 0 = longest demonstration.", lo=0)
+    # --- seeds and length ---------------------------------------------------------------
+    seed: int = _f(0, "Seed of networks, rollouts and sampling.", lo=0)
+    iterations: int = _f(3000, "PPO iterations (one batch of rollouts and one update each).", lo=1)
+    # --- rollout ------------------------------------------------------------------------
+    actors: int = _f(8, "Rollout workers (Ray actors in the ray runtime).", lo=1, hi=1024)
+    envs_per_actor: int = _f(1, "Environments each worker steps in one batch.", lo=1, hi=4096)
+    horizon: int = _f(128, "Steps each environment contributes per iteration (PPO horizon).", lo=1)
+    # --- networks -----------------------------------------------------------------------
+    latent_dim: int = _f(2, "Dimension of the latent code z.", lo=1, hi=64)
+    hidden: int = _f(128, "Hidden units of every MLP (3 layers, ReLU).", lo=4, hi=4096)
+    window: int = _f(4, "Length (steps of (s, a)) of the expert windows the encoder reads.", lo=1)
+    log_std_init: float = _f(-0.5, "Initial log standard deviation of the Gaussian policy.", lo=-10, hi=2)
+    log_std_min: float = _f(-5.0, "Lower clamp of the policy log standard deviation.", lo=-20, hi=0)
+    # --- PPO ----------------------------------------------------------------------------
+    lr: float = _f(1e-4, "Adam step size of the joint policy+encoder optimizer.", lo=0, lo_open=True, hi=1)
+    value_lr: float = _f(1e-4, "Adam step size of the value network.", lo=0, lo_open=True, hi=1)
+    epochs: int = _f(4, "PPO epochs over each batch.", lo=1)
+    minibatch: int = _f(64, "PPO minibatch size (samples).", lo=1)
+    clip: float = _f(0.2, "PPO ratio clip.", lo=0, lo_open=True, hi=1)
+    gamma: float = _f(0.99, "Discount factor.", lo=0, hi=1)
+    gae_lambda: float = _f(0.95, "GAE lambda.", lo=0, hi=1)
+    ent_coef: float = _f(0.001, "lambda_H, weight of the policy entropy bonus.", lo=0)
+    max_grad_norm: float = _f(0.5, "Gradient norm clip of every optimizer (0 = off).", lo=0)
+    normalize_advantages: bool = _f(True, "Standardize advantages per minibatch.")
+    # --- cVAE and contrastive terms -------------------------------------------------------
+    vae_coef: float = _f(1.0, "lambda_1, weight of the cVAE term (0 = no cVAE term).", lo=0)
+    kl_coef: float = _f(0.005, "beta, weight of KL(q(z|window) || N(0, I)) in the cVAE term.", lo=0)
+    vae_windows: int = _f(16, "Expert windows per joint step for the cVAE term.", lo=1)
+    vae_steps: int = _f(16, "(s, a) steps drawn from each window's whole trajectory for the cVAE NLL.", lo=1)
+    sia_coef: float = _f(0.5, "lambda_2, weight of the contrastive loss (0 = ablation without it).", lo=0)
+    sia_margin: float = _f(0.5, "Margin c of the contrastive loss.", lo=0, lo_open=True)
+    sia_pairs: int = _f(64, "Window pairs per joint step for the contrastive loss (half same, half different).", lo=2)
+    # --- discriminator ------------------------------------------------------------------
+    discriminator: str = _f("vail", "Discriminator: 'vail' (information bottleneck) or 'gail' (plain).",
+                            choices=("vail", "gail"))
+    disc_lr: float = _f(1e-4, "Adam step size of the discriminator.", lo=0, lo_open=True, hi=1)
+    disc_epochs: int = _f(1, "Discriminator passes over each policy batch.", lo=1)
+    disc_minibatch: int = _f(128, "Discriminator minibatch (policy samples; as many expert samples).", lo=1)
+    vail_dim: int = _f(32, "Size of the VAIL bottleneck u.", lo=1)
+    vail_ic: float = _f(0.5, "I_c, the VAIL information constraint.", lo=0)
+    vail_beta_lr: float = _f(1e-5, "alpha_beta, step of the VAIL dual update of beta.", lo=0)
+    vail_beta_init: float = _f(0.0, "Initial VAIL beta.", lo=0)
+    # --- runtime ------------------------------------------------------------------------
+    runtime: str = _f("inline", "Runtime: 'inline' (one process) or 'ray' (distributed).",
+                      choices=("inline", "ray"))
+    torch_threads: int = _f(1, "torch intra-op threads of the learner.", lo=1, hi=256)
+    checkpoint_every: int = _f(100, "Write a checkpoint every this many iterations.", lo=1)
+    keep_checkpoints: int = _f(3, "Checkpoints kept in the run directory.", lo=1)
+    log_every: int = _f(10, "Print a progress line every this many iterations.", lo=1)
+    # --- evaluation ---------------------------------------------------------------------
+    eval_trajectories: int = _f(256, "Held-out expert trajectories used by R-MSE/S-MSE.", lo=1)
+    eval_samples: int = _f(256, "Reconstructions (R-MSE) and prior samples (S-MSE) per trajectory.", lo=1)
+    eval_deterministic: bool = _f(True, "Evaluate and generate with the policy mean (no action noise).")
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            _check_value(f, getattr(self, f.name))
+        if self.minibatch > self.actors * self.envs_per_actor * self.horizon:
+            raise ConfigError(
+                f"minibatch={self.minibatch} is larger than one batch "
+                f"(actors*envs_per_actor*horizon = {self.actors * self.envs_per_actor * self.horizon})")
+        if self.log_std_init < self.log_std_min:
+            raise ConfigError(f"log_std_init={self.log_std_init} is below log_std_min={self.log_std_min}")
+
+    # --- building ---------------------------------------------------------------------------
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], *, origin: str = "config") -> "TrainConfig":
+        """Build from a flat mapping (TOML tables are flattened: ``[ppo] clip = 0.1`` is ``clip``)."""
+        flat = _flatten(data, origin)
+        known = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(flat) - set(known))
+        if unknown:
+            raise ConfigError(f"{origin}: unknown key(s) {', '.join(repr(k) for k in unknown)}; "
+                              f"known keys: {', '.join(sorted(known))}")
+        values = {k: _coerce(known[k], v, origin) for k, v in flat.items()}
+        return cls(**values)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, overrides: list[str] | None = None,
+             **cli: Any) -> "TrainConfig":
+        """Defaults <- TOML file <- explicit CLI flags (``cli``, None = not given) <- ``--set`` items."""
+        data: dict[str, Any] = {}
+        if path is not None:
+            p = Path(path)
+            try:
+                with p.open("rb") as fh:
+                    data.update(_flatten(tomllib.load(fh), str(p)))
+            except FileNotFoundError:
+                raise ConfigError(f"config file {p} does not exist") from None
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"config file {p} is not valid TOML: {exc}") from None
+        data.update({k: v for k, v in cli.items() if v is not None})
+        for item in overrides or []:
+            key, sep, raw = item.partition("=")
+            key = key.strip()
+            if not sep or not key:
+                raise ConfigError(f"--set {item!r}: expected key=value")
+            data[key] = _parse_scalar(raw.strip())
+        return cls.from_mapping(data, origin="config")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_toml(self) -> str:
+        lines = ["# mmgail training configuration (resolved)"]
+        for f in fields(self):
+            lines.append(f"# {f.metadata['doc']}")
+            lines.append(f"{f.name} = {_toml_value(getattr(self, f.name))}")
+        return "\n".join(lines) + "\n"
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        return dataclasses.replace(self, **changes)
+
+    @property
+    def batch_size(self) -> int:
+        return self.actors * self.envs_per_actor * self.horizon
+
+
+def describe_keys() -> str:
+    """Human-readable list of every key with its default and doc (for ``--help``)."""
+    out = []
+    for f in fields(TrainConfig):
+        out.append(f"  {f.name} = {f.default!r}\n      {f.metadata['doc']}")
+    return "\n".join(out)
+
+
+# ---------------------------------------------------------------------------------------------
+def _flatten(data: Mapping[str, Any], origin: str, prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for k, v in data.items():
+        if isinstance(v, Mapping):
+            flat.update(_flatten(v, origin, prefix))  # tables group keys; names stay flat
+        else:
+            if k in flat:
+                raise ConfigError(f"{origin}: key {k!r} given twice")
+            flat[k] = v
+    return flat
+
+
+def _parse_scalar(raw: str) -> Any:
+    low = raw.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    try:
+        return int(raw)
+    except ValueError:
+        pass
+    try:
+        return float(raw)
+    except ValueError:
+        pass
+    if len(raw) >= 2 and raw[0] == raw[-1] and raw[0] in "'\"":
+        return raw[1:-1]
+    return raw
+
+
+def _coerce(f: dataclasses.Field, v: Any, origin: str) -> Any:
+    typ = f.type if isinstance(f.type, str) else f.type.__name__
+    if typ == "bool":
+        if isinstance(v, bool):
+            return v
+        raise ConfigError(f"{origin}: {f.name}={v!r} must be true or false")
+    if typ == "int":
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (isinstance(v, float) and not v.is_integer()):
+            raise ConfigError(f"{origin}: {f.name}={v!r} must be an integer")
+        return int(v)
+    if typ == "float":
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ConfigError(f"{origin}: {f.name}={v!r} must be a number")
+        return float(v)
+    if typ == "str":
+        if not isinstance(v, str):
+            raise ConfigError(f"{origin}: {f.name}={v!r} must be a string")
+        return v
+    raise AssertionError(f"unhandled config type {typ}")  # pragma: no cover
+
+
+def _check_value(f: dataclasses.Field, v: Any) -> None:
+    m = f.metadata
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ConfigError(f"{f.name}={v!r} must be finite")
+    if m.get("choices") is not None and v not in m["choices"]:
+        raise ConfigError(f"{f.name}={v!r} is not one of {', '.join(map(repr, m['choices']))}")
+    lo, hi = m.get("lo"), m.get("hi")
+    if isinstance(v, (int, float)) and not isinstance(v, bool):
+        if lo is not None and (v < lo or (m.get("lo_open") and v <= lo)):
+            rel = ">" if m.get("lo_open") else ">="
+            rng = f"{rel} {lo}" + (f" and <= {hi}" if hi is not None else "")
+            raise ConfigError(f"{f.name}={v!r} out of range: must be {rng}")
+        if hi is not None and v > hi:
+            raise ConfigError(f"{f.name}={v!r} out of range: must be <= {hi}")
+    if f.name == "env" and not v:
+        raise ConfigError("env must not be empty")
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    return repr(v)

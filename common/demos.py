@@ -1,0 +1,529 @@
+"""Expert demonstration sets: generation, validation and ``.npz`` files.
+
+An expert set is a list of ragged trajectories of points in R^d.  Trajectory i has L_i points
+p_0 .. p_{L_i-1} and L_i - 1 actions; when no actions are stored the action at t is the
+displacement p_{t+1} - p_t.
+
+File format (``.npz``, read with ``numpy.load(path, allow_pickle=False)``)
+--------------------------------------------------------------------------
+``positions``   float or integer array (N_total, d): all trajectories' points, concatenated in
+                order.  Required.
+``lengths``     integer array (N,): number of points of each trajectory; must sum to N_total.
+``offsets``     integer array (N+1,): alternative to ``lengths``; starts at 0, never decreases,
+                ends at N_total; trajectory i is ``positions[offsets[i]:offsets[i+1]]``.
+                One of ``lengths``/``offsets`` is required (if both are given they must agree).
+``actions``     optional float array (N_total - N, d): each trajectory's L_i - 1 actions,
+                concatenated in the same order as the positions.
+``modes``       optional integer array (N,): a mode label per trajectory (evaluation only).
+``mode_names``  optional string array: a name per mode label.
+``env``         optional string: ``"circle"``, ``"traffic"`` or ``"custom"`` (default).
+
+Other keys are ignored.  Every trajectory must be finite and have at least ``min_length``
+points (the caller passes the encoder window + 1).  Problems raise :class:`DemoFileError`,
+whose message names the file, the key and, where it applies, the trajectory index, e.g.
+``demos.npz: key 'positions': trajectory 3 has 4 points, fewer than min_length 5``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import numbers
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from common.envs import (
+    ENV_NAMES,
+    EXPERT_MODE_NAMES,
+    Expert,
+    KinematicVecEnv,
+    spec_by_name,
+)
+
+__all__ = [
+    "ExpertSet",
+    "DemoFileError",
+    "generate_experts",
+    "save_demos",
+    "load_demos",
+]
+
+_DIGEST_VERSION = b"mmgail-expertset-v1"
+
+
+class DemoFileError(ValueError):
+    """A demonstration file that cannot be used (message names file, key and trajectory)."""
+
+
+def _frozen(arr: np.ndarray, dtype) -> np.ndarray:
+    out = np.array(arr, dtype=dtype)  # always a private copy
+    out.setflags(write=False)
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class ExpertSet:
+    """Ragged expert trajectories plus optional actions and mode labels (validated).
+
+    Arrays are copied and made read-only on construction.  Compare sets with :meth:`digest`.
+    """
+
+    positions: tuple[np.ndarray, ...]
+    """Trajectory i: (L_i, d) float64 points, L_i >= 2."""
+    actions: tuple[np.ndarray, ...] | None
+    """Trajectory i: (L_i - 1, d) actions as the environment applies them; None -> displacements."""
+    modes: np.ndarray | None
+    """(N,) int mode labels, for evaluation only."""
+    mode_names: tuple[str, ...] | None
+    """Name of each mode label."""
+    env: str
+    """``"circle"``, ``"traffic"`` or ``"custom"``."""
+    source: str
+    """Where the data came from (a file path or ``generated:...``), for messages."""
+
+    def __post_init__(self) -> None:
+        if isinstance(self.positions, np.ndarray) or not isinstance(self.positions, (tuple, list)):
+            raise ValueError("ExpertSet.positions must be a tuple of (L_i, d) arrays")
+        if len(self.positions) == 0:
+            raise ValueError("ExpertSet.positions: needs at least one trajectory")
+        positions = []
+        dim = None
+        for i, p in enumerate(self.positions):
+            arr = np.asarray(p)
+            if arr.dtype.kind not in "fiu":
+                raise ValueError(f"ExpertSet.positions: trajectory {i} is not numeric ({arr.dtype})")
+            if arr.ndim != 2 or arr.shape[1] < 1:
+                raise ValueError(f"ExpertSet.positions: trajectory {i} must be 2-D (L, d), got shape {arr.shape}")
+            if dim is None:
+                dim = arr.shape[1]
+            elif arr.shape[1] != dim:
+                raise ValueError(
+                    f"ExpertSet.positions: trajectory {i} has dimension {arr.shape[1]}, trajectory 0 has {dim}"
+                )
+            if arr.shape[0] < 2:
+                raise ValueError(f"ExpertSet.positions: trajectory {i} has {arr.shape[0]} points, needs at least 2")
+            if not np.all(np.isfinite(arr)):
+                raise ValueError(f"ExpertSet.positions: trajectory {i} has non-finite values")
+            positions.append(_frozen(arr, np.float64))
+        object.__setattr__(self, "positions", tuple(positions))
+
+        if self.actions is not None:
+            if isinstance(self.actions, np.ndarray) or not isinstance(self.actions, (tuple, list)):
+                raise ValueError("ExpertSet.actions must be None or a tuple of (L_i - 1, d) arrays")
+            if len(self.actions) != len(positions):
+                raise ValueError(
+                    f"ExpertSet.actions: {len(self.actions)} trajectories, positions has {len(positions)}"
+                )
+            actions = []
+            for i, (a, p) in enumerate(zip(self.actions, positions)):
+                arr = np.asarray(a)
+                expected = (p.shape[0] - 1, dim)
+                if arr.dtype.kind not in "fiu" or arr.shape != expected:
+                    raise ValueError(
+                        f"ExpertSet.actions: trajectory {i} must be numeric with shape {expected}, "
+                        f"got {arr.dtype} {arr.shape}"
+                    )
+                if not np.all(np.isfinite(arr)):
+                    raise ValueError(f"ExpertSet.actions: trajectory {i} has non-finite values")
+                actions.append(_frozen(arr, np.float64))
+            object.__setattr__(self, "actions", tuple(actions))
+
+        if self.mode_names is not None:
+            names = tuple(self.mode_names)
+            if not names or not all(isinstance(s, str) for s in names):
+                raise ValueError("ExpertSet.mode_names must be a non-empty sequence of str")
+            object.__setattr__(self, "mode_names", names)
+
+        if self.modes is not None:
+            modes = np.asarray(self.modes)
+            if modes.dtype.kind not in "iu" or modes.shape != (len(positions),):
+                raise ValueError(
+                    f"ExpertSet.modes must be an integer array of shape ({len(positions)},), "
+                    f"got {modes.dtype} {modes.shape}"
+                )
+            if modes.size and modes.min() < 0:
+                raise ValueError("ExpertSet.modes must be >= 0")
+            if self.mode_names is not None and modes.size and modes.max() >= len(self.mode_names):
+                raise ValueError(
+                    f"ExpertSet.modes: label {int(modes.max())} has no name "
+                    f"(mode_names has {len(self.mode_names)})"
+                )
+            object.__setattr__(self, "modes", _frozen(modes, np.int64))
+
+        if not isinstance(self.env, str) or self.env not in ENV_NAMES:
+            raise ValueError(f"ExpertSet.env must be one of {', '.join(ENV_NAMES)}, got {self.env!r}")
+        if self.env in ("circle", "traffic") and dim != 2:
+            raise ValueError(f"ExpertSet.env {self.env!r} needs 2-D positions, got dimension {dim}")
+        if not isinstance(self.source, str):
+            raise ValueError(f"ExpertSet.source must be a str, got {type(self.source).__name__}")
+
+    # -- sizes -------------------------------------------------------------------------------
+
+    @property
+    def num_trajectories(self) -> int:
+        return len(self.positions)
+
+    @property
+    def dim(self) -> int:
+        return int(self.positions[0].shape[1])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """(N,) number of points per trajectory."""
+        return np.array([p.shape[0] for p in self.positions], dtype=np.int64)
+
+    def __len__(self) -> int:
+        return self.num_trajectories
+
+    # -- data views --------------------------------------------------------------------------
+
+    def action_arrays(self) -> tuple[np.ndarray, ...]:
+        """Per-trajectory (L_i - 1, d) actions: the stored ones, or displacements."""
+        if self.actions is not None:
+            return self.actions
+        return tuple(np.diff(p, axis=0) for p in self.positions)
+
+    def states(self, i: int, history: int = 5) -> np.ndarray:
+        """States s_0 .. s_{L_i-2} of trajectory i as (L_i - 1, history * d) float32.
+
+        s_t is p_{t-history+1} .. p_t flattened oldest -> newest, with indices before 0
+        replaced by p_0 -- the same layout :class:`~common.envs.KinematicVecEnv` observes.
+        """
+        if isinstance(history, bool) or not isinstance(history, numbers.Integral) or history < 1:
+            raise ValueError(f"history must be an integer >= 1, got {history!r}")
+        p = self.positions[i]
+        steps = p.shape[0] - 1
+        idx = np.arange(steps)[:, None] + np.arange(1 - history, 1)[None, :]
+        idx = np.maximum(idx, 0)
+        return p[idx].reshape(steps, history * p.shape[1]).astype(np.float32)
+
+    def subset(self, idx) -> ExpertSet:
+        """The trajectories selected by ``idx`` (indices, a bool mask, or a slice), in that order."""
+        chosen = np.arange(self.num_trajectories)[idx]
+        chosen = np.atleast_1d(chosen)
+        if chosen.size == 0:
+            raise ValueError("subset: selects no trajectories")
+        picks = [int(k) for k in chosen]
+        return ExpertSet(
+            positions=tuple(self.positions[k] for k in picks),
+            actions=None if self.actions is None else tuple(self.actions[k] for k in picks),
+            modes=None if self.modes is None else self.modes[chosen],
+            mode_names=self.mode_names,
+            env=self.env,
+            source=self.source,
+        )
+
+    def digest(self) -> str:
+        """sha256 hex digest of the data (positions, lengths, actions, modes, names, env).
+
+        Independent of ``source`` and of the Python session.
+        """
+        h = hashlib.sha256()
+
+        def put(tag: bytes, payload: bytes) -> None:
+            h.update(tag)
+            h.update(len(payload).to_bytes(8, "little"))
+            h.update(payload)
+
+        put(b"version", _DIGEST_VERSION)
+        put(b"env", self.env.encode())
+        put(b"dim", str(self.dim).encode())
+        put(b"lengths", self.lengths.astype("<i8").tobytes())
+        put(b"positions", np.concatenate(self.positions).astype("<f8").tobytes())
+        if self.actions is not None:
+            put(b"actions", np.concatenate(self.actions).astype("<f8").tobytes())
+        if self.modes is not None:
+            put(b"modes", self.modes.astype("<i8").tobytes())
+        if self.mode_names is not None:
+            put(b"mode_names", "\x00".join(self.mode_names).encode())
+        return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------
+# Generation
+# ---------------------------------------------------------------------------------------------
+
+
+def generate_experts(spec_name: str, per_mode: int = 1024, seed: int = 0) -> ExpertSet:
+    """Run every expert of ``spec_name`` (``"circle"``/``"traffic"``) for ``per_mode`` episodes.
+
+    One vectorized environment per mode, seeded from ``seed`` and the mode index.  A
+    trajectory holds p_0 .. p_T where T is the step at which the episode ended; its actions
+    are the environment's effective (unit) actions.  Trajectories are ordered by mode.
+    """
+    spec = spec_by_name(spec_name)
+    if isinstance(per_mode, bool) or not isinstance(per_mode, numbers.Integral) or per_mode < 1:
+        raise ValueError(f"per_mode must be an integer >= 1, got {per_mode!r}")
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    names = EXPERT_MODE_NAMES[spec_name]
+    seeds = np.random.SeedSequence(int(seed)).spawn(len(names))
+    n, d, horizon = int(per_mode), spec.dim, spec.max_steps
+
+    positions: list[np.ndarray] = []
+    actions: list[np.ndarray] = []
+    modes: list[int] = []
+    for mode, mode_seed in enumerate(seeds):
+        env = KinematicVecEnv(spec, n, np.random.default_rng(mode_seed))
+        expert = Expert(spec_name, mode, n)
+        pos_buf = np.empty((horizon + 1, n, d))
+        act_buf = np.empty((horizon, n, d))
+        pos_buf[0] = env.position
+        end = np.zeros(n, dtype=np.int64)  # number of actions when the episode ended; 0 = running
+        for t in range(horizon):
+            raw = expert(env.position)
+            act_buf[t] = spec.effective_action(raw)
+            _, done = env.step(raw)
+            pos_buf[t + 1] = env.position
+            newly = done & (end == 0)
+            end[newly] = t + 1
+            if np.all(end > 0):
+                break
+        # step() reports done at max_steps, so every episode has ended here
+        for k in range(n):
+            T = int(end[k])
+            positions.append(pos_buf[: T + 1, k])
+            actions.append(act_buf[:T, k])
+            modes.append(mode)
+
+    return ExpertSet(
+        positions=tuple(positions),
+        actions=tuple(actions),
+        modes=np.asarray(modes, dtype=np.int64),
+        mode_names=tuple(names),
+        env=spec_name,
+        source=f"generated:{spec_name}:seed={int(seed)}:per_mode={n}",
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Files
+# ---------------------------------------------------------------------------------------------
+
+
+def save_demos(es: ExpertSet, path) -> None:
+    """Write ``es`` to ``path`` in the documented ``.npz`` format, atomically.
+
+    The file is written under a temporary name in the same directory, fsynced, then renamed
+    over ``path`` (the name is used as given; no ``.npz`` is appended).
+    """
+    if not isinstance(es, ExpertSet):
+        raise TypeError(f"save_demos needs an ExpertSet, got {type(es).__name__}")
+    path = Path(path)
+    arrays: dict[str, np.ndarray] = {
+        "positions": np.concatenate(es.positions).astype(np.float64),
+        "lengths": es.lengths,
+        "env": np.array(es.env),
+    }
+    if es.actions is not None:
+        arrays["actions"] = np.concatenate(es.actions).astype(np.float64)
+    if es.modes is not None:
+        arrays["modes"] = np.asarray(es.modes, dtype=np.int64)
+    if es.mode_names is not None:
+        arrays["mode_names"] = np.array(es.mode_names, dtype=str)
+
+    directory = path.parent if str(path.parent) else Path(".")
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp_name, path)
+    except BaseException:
+        try:
+            os.unlink(tmp_name)
+        except FileNotFoundError:
+            pass
+        raise
+    try:  # make the rename itself durable where the platform allows it
+        dir_fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
+
+
+def _first_nonfinite(flat: np.ndarray, starts: np.ndarray) -> tuple[int, int] | None:
+    """(trajectory, time step) of the first non-finite row of a concatenated array."""
+    bad_rows = np.flatnonzero(~np.all(np.isfinite(flat), axis=1))
+    if bad_rows.size == 0:
+        return None
+    row = int(bad_rows[0])
+    traj = int(np.searchsorted(starts, row, side="right") - 1)
+    return traj, row - int(starts[traj])
+
+
+def load_demos(path, *, min_length: int) -> ExpertSet:
+    """Read and validate an ``.npz`` demonstration file (format in the module docstring).
+
+    Every trajectory needs at least ``min_length`` points (and never fewer than 2).
+    Raises :class:`DemoFileError` naming the file, the key and the trajectory.
+    """
+    if isinstance(min_length, bool) or not isinstance(min_length, numbers.Integral):
+        raise ValueError(f"min_length must be an integer, got {min_length!r}")
+    need = max(int(min_length), 2)
+    name = str(path)
+
+    def fail(key: str | None, msg: str) -> DemoFileError:
+        where = f"{name}: key {key!r}: " if key is not None else f"{name}: "
+        return DemoFileError(where + msg)
+
+    if not os.path.exists(name):
+        raise fail(None, "file not found")
+    if os.path.isdir(name):
+        raise fail(None, "is a directory, expected an .npz file")
+    try:
+        archive = np.load(name, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
+        raise fail(None, f"not a valid .npz file ({exc})") from None
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise fail(None, "not an .npz archive (a single .npy array or similar)")
+
+    with archive:
+        keys = set(archive.files)
+
+        def read(key: str) -> np.ndarray | None:
+            if key not in keys:
+                return None
+            try:
+                return np.asarray(archive[key])
+            except Exception as exc:  # object arrays (need pickle), corrupt members, ...
+                raise fail(key, f"cannot be read without pickle or is corrupt ({exc})") from None
+
+        # -- positions ------------------------------------------------------------------------
+        pos = read("positions")
+        if pos is None:
+            raise fail("positions", "missing (required)")
+        if pos.ndim != 2:
+            raise fail("positions", f"must be a 2-D array (N_total, d), got shape {pos.shape}")
+        if pos.dtype.kind not in "fiu":
+            raise fail("positions", f"must be a float or integer array, got dtype {pos.dtype}")
+        total, dim = pos.shape
+        if total < 1 or dim < 1:
+            raise fail("positions", f"is empty (shape {pos.shape})")
+
+        # -- lengths / offsets ----------------------------------------------------------------
+        lengths = read("lengths")
+        offsets = read("offsets")
+        if lengths is None and offsets is None:
+            raise fail("lengths", "missing: one of 'lengths' or 'offsets' is required")
+        if lengths is not None:
+            if lengths.ndim != 1 or lengths.dtype.kind not in "iu" or lengths.size < 1:
+                raise fail("lengths", f"must be a non-empty 1-D integer array, got {lengths.dtype} {lengths.shape}")
+            lengths = lengths.astype(np.int64)
+            neg = np.flatnonzero(lengths < 0)
+            if neg.size:
+                raise fail("lengths", f"trajectory {int(neg[0])} has negative length {int(lengths[neg[0]])}")
+            if int(lengths.sum()) != total:
+                raise fail("lengths", f"sum to {int(lengths.sum())}, but 'positions' has {total} rows")
+        if offsets is not None:
+            if offsets.ndim != 1 or offsets.dtype.kind not in "iu" or offsets.size < 2:
+                raise fail("offsets", f"must be a 1-D integer array of length N+1 >= 2, got {offsets.dtype} {offsets.shape}")
+            offsets = offsets.astype(np.int64)
+            if offsets[0] != 0:
+                raise fail("offsets", f"must start at 0, got {int(offsets[0])}")
+            dec = np.flatnonzero(np.diff(offsets) < 0)
+            if dec.size:
+                raise fail("offsets", f"not monotone: decreases at trajectory {int(dec[0])}")
+            if offsets[-1] != total:
+                raise fail("offsets", f"must end at {total} (rows of 'positions'), got {int(offsets[-1])}")
+            from_offsets = np.diff(offsets)
+            if lengths is not None and not np.array_equal(lengths, from_offsets):
+                raise fail("offsets", "disagree with 'lengths'")
+            lengths = from_offsets
+        n_traj = int(lengths.size)
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+
+        # -- actions --------------------------------------------------------------------------
+        acts = read("actions")
+        if acts is not None:
+            expected = (total - n_traj, dim)
+            if acts.dtype.kind not in "fiu":
+                raise fail("actions", f"must be a float array, got dtype {acts.dtype}")
+            if acts.ndim != 2:
+                raise fail("actions", f"expected shape {expected} (one row per step), got {acts.shape}")
+            if acts.shape[1] != dim:
+                raise fail(
+                    "actions",
+                    f"wrong dimension {acts.shape[1]}, positions have d={dim}; expected shape {expected}",
+                )
+            if acts.shape[0] != expected[0]:
+                raise fail("actions", f"expected shape {expected} (one row per step), got {acts.shape}")
+
+        # -- labels ---------------------------------------------------------------------------
+        modes = read("modes")
+        if modes is not None:
+            if modes.ndim != 1 or modes.dtype.kind not in "iu":
+                raise fail("modes", f"must be a 1-D integer array, got {modes.dtype} {modes.shape}")
+            if modes.shape[0] != n_traj:
+                raise fail("modes", f"has {modes.shape[0]} entries, expected one per trajectory ({n_traj})")
+            if modes.size and modes.min() < 0:
+                bad = int(np.flatnonzero(modes < 0)[0])
+                raise fail("modes", f"trajectory {bad} has negative label {int(modes[bad])}")
+        names_arr = read("mode_names")
+        mode_names = None
+        if names_arr is not None:
+            if names_arr.dtype.kind not in "US" or names_arr.ndim != 1 or names_arr.size < 1:
+                raise fail("mode_names", f"must be a non-empty 1-D string array, got {names_arr.dtype} {names_arr.shape}")
+            mode_names = tuple(
+                v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v) for v in names_arr.tolist()
+            )
+            if modes is not None and modes.size and int(modes.max()) >= len(mode_names):
+                bad = int(np.flatnonzero(modes >= len(mode_names))[0])
+                raise fail(
+                    "modes",
+                    f"trajectory {bad} has label {int(modes[bad])}, but 'mode_names' has {len(mode_names)} names",
+                )
+        env_arr = read("env")
+        env = "custom"
+        if env_arr is not None:
+            if env_arr.dtype.kind not in "US" or env_arr.size != 1:
+                raise fail("env", f"must be a single string, got {env_arr.dtype} {env_arr.shape}")
+            value = env_arr.reshape(()).item()
+            env = value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
+            if env not in ENV_NAMES:
+                raise fail("env", f"must be one of {', '.join(ENV_NAMES)}, got {env!r}")
+            if env in ("circle", "traffic") and dim != 2:
+                raise fail("env", f"{env!r} needs 2-D positions, got d={dim}")
+
+        # -- values ---------------------------------------------------------------------------
+        bad = _first_nonfinite(pos.astype(np.float64), starts)
+        if bad is not None:
+            raise fail("positions", f"trajectory {bad[0]}, time step {bad[1]}: non-finite value (NaN or inf)")
+        if acts is not None:
+            bad = _first_nonfinite(acts.astype(np.float64), starts - np.arange(n_traj))
+            if bad is not None:
+                raise fail("actions", f"trajectory {bad[0]}, time step {bad[1]}: non-finite value (NaN or inf)")
+        short = np.flatnonzero(lengths < need)
+        if short.size:
+            k = int(short[0])
+            raise fail(
+                "positions",
+                f"trajectory {k} has {int(lengths[k])} points, fewer than min_length {need}",
+            )
+
+        traj_pos = tuple(pos[s : s + L] for s, L in zip(starts, lengths))
+        traj_act = None
+        if acts is not None:
+            a_starts = starts - np.arange(n_traj)
+            traj_act = tuple(acts[s : s + L - 1] for s, L in zip(a_starts, lengths))
+        try:
+            return ExpertSet(
+                positions=traj_pos,
+                actions=traj_act,
+                modes=None if modes is None else modes.astype(np.int64),
+                mode_names=mode_names,
+                env=env,
+                source=name,
+            )
+        except ValueError as exc:  # anything the checks above did not phrase already
+            raise fail(None, str(exc)) from None

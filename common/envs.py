@@ -1,0 +1,562 @@
+"""Vectorized kinematic environments and the scripted experts of the 2-D tasks.
+
+Every task in mmgail (circle, traffic and environments derived from a user's own
+demonstrations) is the same point-mass world:
+
+* the state is the last ``history`` positions, flattened oldest -> newest, so a state has
+  ``history * dim`` floats; at reset the whole history is filled with the start point p0;
+* an action is turned into a step by the spec's ``action_rule``:
+  ``"direction"`` -> ``speed * a / |a|`` (an action shorter than 1e-8 means the unit vector
+  e_1 = (1, 0, ...)), ``"displacement"`` -> ``clip(a, -max_action, max_action)`` per axis;
+* Gaussian noise with std ``step_noise`` is added per axis to every step;
+* an episode ends when, after a step, any coordinate is ``<= low`` or ``>= high`` on its
+  axis, or when ``max_steps`` actions have been taken.
+
+Environments never reset themselves; the caller resets the finished ones with
+``env.reset(mask=done)``.
+
+The experts are deterministic action rules (the stochasticity comes from the environment's
+noise).  They are vectorized over a batch of environments; see :func:`expert_actions` and
+:class:`Expert`.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+__all__ = [
+    "ENV_NAMES",
+    "BUILTIN_ENVS",
+    "ACTION_RULES",
+    "KinematicSpec",
+    "circle_spec",
+    "traffic_spec",
+    "custom_spec_from_demos",
+    "spec_by_name",
+    "KinematicVecEnv",
+    "CIRCLE_MODE_NAMES",
+    "TRAFFIC_MODE_NAMES",
+    "EXPERT_MODE_NAMES",
+    "CHORD_LENGTH",
+    "expert_actions",
+    "initial_phase",
+    "Expert",
+]
+
+#: Names a :class:`KinematicSpec` may carry.
+ENV_NAMES = ("circle", "traffic", "custom")
+#: Environments with built-in specs and experts (what :func:`spec_by_name` accepts).
+BUILTIN_ENVS = ("circle", "traffic")
+#: Ways an action becomes a step.
+ACTION_RULES = ("direction", "displacement")
+
+_TINY_ACTION = 1e-8
+
+
+# ---------------------------------------------------------------------------------------------
+# Spec
+# ---------------------------------------------------------------------------------------------
+
+
+def _bad(field_name: str, value, why: str) -> ValueError:
+    return ValueError(f"KinematicSpec.{field_name}: {why}, got {value!r}")
+
+
+def _as_int(field_name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise _bad(field_name, value, "must be an integer")
+    value = int(value)
+    if value < minimum:
+        raise _bad(field_name, value, f"must be >= {minimum}")
+    return value
+
+
+def _as_float(field_name: str, value, *, positive: bool) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise _bad(field_name, value, "must be a real number")
+    value = float(value)
+    if not math.isfinite(value):
+        raise _bad(field_name, value, "must be finite")
+    if positive and value <= 0.0:
+        raise _bad(field_name, value, "must be > 0")
+    if not positive and value < 0.0:
+        raise _bad(field_name, value, "must be >= 0")
+    return value
+
+
+def _as_point(field_name: str, value, dim: int) -> tuple[float, ...]:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _bad(field_name, value, f"must be a sequence of {dim} numbers") from None
+    if arr.shape != (dim,):
+        raise _bad(field_name, value, f"must have exactly {dim} entries (dim)")
+    if not np.all(np.isfinite(arr)):
+        raise _bad(field_name, value, "must be finite")
+    return tuple(float(v) for v in arr)
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class KinematicSpec:
+    """Everything that defines one kinematic environment (validated on construction)."""
+
+    name: str
+    """``"circle"``, ``"traffic"`` or ``"custom"``."""
+    dim: int
+    """Position dimension d (the action has the same dimension)."""
+    history: int
+    """Number of past positions in a state; the state has ``history * dim`` floats."""
+    max_steps: int
+    """Largest number of actions in an episode."""
+    action_rule: str
+    """``"direction"`` (unit direction times ``speed``) or ``"displacement"`` (clipped)."""
+    speed: float
+    """Step length of the ``"direction"`` rule (unused by ``"displacement"``)."""
+    max_action: float
+    """Per-axis clip of the ``"displacement"`` rule (unused by ``"direction"``)."""
+    step_noise: float
+    """Std of the Gaussian noise added to each axis of each step."""
+    start_noise: float
+    """Std of the Gaussian noise added to each axis of the start point."""
+    start_center: tuple[float, ...]
+    """Start point when ``start_points`` is None (before ``start_noise``)."""
+    low: tuple[float, ...]
+    """Lower bounds: the episode ends once a coordinate is ``<= low``."""
+    high: tuple[float, ...]
+    """Upper bounds: the episode ends once a coordinate is ``>= high``."""
+    start_points: np.ndarray | None = field(default=None)
+    """Optional (k, dim) candidate start points, one drawn uniformly per reset."""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or self.name not in ENV_NAMES:
+            raise _bad("name", self.name, f"must be one of {', '.join(ENV_NAMES)}")
+        dim = _as_int("dim", self.dim, 1)
+        history = _as_int("history", self.history, 1)
+        max_steps = _as_int("max_steps", self.max_steps, 1)
+        if not isinstance(self.action_rule, str) or self.action_rule not in ACTION_RULES:
+            raise _bad("action_rule", self.action_rule, f"must be one of {', '.join(ACTION_RULES)}")
+        speed = _as_float("speed", self.speed, positive=True)
+        max_action = _as_float("max_action", self.max_action, positive=True)
+        step_noise = _as_float("step_noise", self.step_noise, positive=False)
+        start_noise = _as_float("start_noise", self.start_noise, positive=False)
+        center = _as_point("start_center", self.start_center, dim)
+        low = _as_point("low", self.low, dim)
+        high = _as_point("high", self.high, dim)
+        if not all(lo < hi for lo, hi in zip(low, high)):
+            raise _bad("high", high, f"must be > low {low} on every axis")
+        if not all(lo < c < hi for lo, c, hi in zip(low, center, high)):
+            raise _bad("start_center", center, "must lie strictly inside (low, high)")
+        points = self.start_points
+        if points is not None:
+            try:
+                points = np.array(points, dtype=np.float64)  # private copy
+            except (TypeError, ValueError):
+                raise _bad("start_points", self.start_points, "must be a numeric array") from None
+            if points.ndim != 2 or points.shape[0] < 1 or points.shape[1] != dim:
+                raise _bad("start_points", points.shape, f"must have shape (k >= 1, {dim})")
+            if not np.all(np.isfinite(points)):
+                raise _bad("start_points", "non-finite values", "must be finite")
+            lo_arr, hi_arr = np.asarray(low), np.asarray(high)
+            outside = np.flatnonzero(np.any((points <= lo_arr) | (points >= hi_arr), axis=1))
+            if outside.size:
+                raise _bad(
+                    "start_points",
+                    points[outside[0]].tolist(),
+                    f"row {int(outside[0])} must lie strictly inside (low, high)",
+                )
+            points.setflags(write=False)
+        for name, value in (
+            ("dim", dim),
+            ("history", history),
+            ("max_steps", max_steps),
+            ("speed", speed),
+            ("max_action", max_action),
+            ("step_noise", step_noise),
+            ("start_noise", start_noise),
+            ("start_center", center),
+            ("low", low),
+            ("high", high),
+            ("start_points", points),
+        ):
+            object.__setattr__(self, name, value)
+
+    # equality/hash by value (the array field rules out the generated ones)
+    def _key(self) -> tuple:
+        out = []
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, np.ndarray):
+                value = (value.shape, value.tobytes())
+            out.append(value)
+        return tuple(out)
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, KinematicSpec):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of a flattened state."""
+        return self.history * self.dim
+
+    @property
+    def act_dim(self) -> int:
+        """Length of an action (equals ``dim``)."""
+        return self.dim
+
+    def effective_action(self, a: np.ndarray) -> np.ndarray:
+        """Map raw actions (..., dim) to what the environment applies before speed and noise.
+
+        ``"direction"``: the unit vector a/|a| (e_1 when |a| < 1e-8); ``"displacement"``: the
+        per-axis clip to [-max_action, max_action].  Returns float64.
+        """
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim < 1 or a.shape[-1] != self.dim:
+            raise ValueError(f"actions must have shape (..., {self.dim}), got {a.shape}")
+        if self.action_rule == "displacement":
+            return np.clip(a, -self.max_action, self.max_action)
+        norm = np.linalg.norm(a, axis=-1, keepdims=True)
+        tiny = norm < _TINY_ACTION
+        safe = np.where(tiny, 1.0, norm)
+        unit = a / safe
+        e1 = np.zeros(self.dim)
+        e1[0] = 1.0
+        return np.where(tiny, e1, unit)
+
+
+def circle_spec(history: int = 5) -> KinematicSpec:
+    """The circle task: unit-direction actions, speed 0.02, box |x|, |y| < 1, 256 steps."""
+    return KinematicSpec(
+        name="circle",
+        dim=2,
+        history=history,
+        max_steps=256,
+        action_rule="direction",
+        speed=0.02,
+        max_action=1.0,
+        step_noise=0.0005,
+        start_noise=0.01,
+        start_center=(0.0, 0.0),
+        low=(-1.0, -1.0),
+        high=(1.0, 1.0),
+    )
+
+
+def traffic_spec(history: int = 5) -> KinematicSpec:
+    """The traffic task: speed 0.02, box |x| < 1, |y| < 0.5, 80 steps."""
+    return KinematicSpec(
+        name="traffic",
+        dim=2,
+        history=history,
+        max_steps=80,
+        action_rule="direction",
+        speed=0.02,
+        max_action=1.0,
+        step_noise=0.001,
+        start_noise=0.008,
+        start_center=(0.0, 0.0),
+        low=(-1.0, -0.5),
+        high=(1.0, 0.5),
+    )
+
+
+def spec_by_name(name: str) -> KinematicSpec:
+    """Built-in spec for ``"circle"`` or ``"traffic"``."""
+    if name == "circle":
+        return circle_spec()
+    if name == "traffic":
+        return traffic_spec()
+    raise ValueError(f"unknown environment {name!r}; allowed: {', '.join(BUILTIN_ENVS)}")
+
+
+def custom_spec_from_demos(
+    demos, margin: float = 0.1, horizon: int | None = None, *, history: int = 5
+) -> KinematicSpec:
+    """Derive a displacement environment from an :class:`~common.demos.ExpertSet`.
+
+    Bounds are the data's per-axis min/max widened by ``margin`` times the range (a range of 0
+    counts as 1.0); each episode starts at the first point of a random demo (no noise); the
+    per-axis action clip is twice the largest |displacement| in the data; ``max_steps`` is
+    ``horizon`` or the longest demo's number of actions.
+    """
+    if isinstance(margin, bool) or not isinstance(margin, numbers.Real) or not (
+        math.isfinite(float(margin)) and float(margin) > 0.0
+    ):
+        raise ValueError(f"margin must be a finite number > 0, got {margin!r}")
+    if horizon is not None and (
+        isinstance(horizon, bool) or not isinstance(horizon, numbers.Integral) or horizon < 1
+    ):
+        raise ValueError(f"horizon must be None or an integer >= 1, got {horizon!r}")
+    trajectories = [np.asarray(p, dtype=np.float64) for p in demos.positions]
+    everything = np.concatenate(trajectories, axis=0)
+    lo, hi = everything.min(axis=0), everything.max(axis=0)
+    span = hi - lo
+    span = np.where(span > 0.0, span, 1.0)
+    largest_step = max(
+        (float(np.max(np.abs(np.diff(p, axis=0)))) for p in trajectories if len(p) > 1),
+        default=0.0,
+    )
+    max_action = 2.0 * largest_step if largest_step > 0.0 else 1e-6
+    starts = np.stack([p[0] for p in trajectories])
+    longest = max(len(p) for p in trajectories) - 1
+    return KinematicSpec(
+        name="custom",
+        dim=int(everything.shape[1]),
+        history=history,
+        max_steps=int(horizon) if horizon is not None else max(longest, 1),
+        action_rule="displacement",
+        speed=1.0,
+        max_action=max_action,
+        step_noise=0.0,
+        start_noise=0.0,
+        start_center=tuple(starts.mean(axis=0)),
+        low=tuple(lo - float(margin) * span),
+        high=tuple(hi + float(margin) * span),
+        start_points=starts,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Vectorized environment
+# ---------------------------------------------------------------------------------------------
+
+
+class KinematicVecEnv:
+    """``num_envs`` independent copies of one kinematic environment, stepped together.
+
+    All envs are reset once on construction.  ``step`` never resets: after ``done`` the caller
+    calls ``reset(mask=done)``.  Observations are float32, internal positions float64.
+    """
+
+    def __init__(self, spec: KinematicSpec, num_envs: int, rng: np.random.Generator):
+        if not isinstance(spec, KinematicSpec):
+            raise TypeError(f"spec must be a KinematicSpec, got {type(spec).__name__}")
+        if isinstance(num_envs, bool) or not isinstance(num_envs, numbers.Integral) or num_envs < 1:
+            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy Generator, got {type(rng).__name__}")
+        self.spec = spec
+        self.num_envs = int(num_envs)
+        self.rng = rng
+        n, h, d = self.num_envs, spec.history, spec.dim
+        self._hist = np.zeros((n, h, d), dtype=np.float64)  # oldest -> newest
+        self._steps = np.zeros(n, dtype=np.int64)
+        self._low = np.asarray(spec.low, dtype=np.float64)
+        self._high = np.asarray(spec.high, dtype=np.float64)
+        self._center = np.asarray(spec.start_center, dtype=np.float64)
+        self.reset()
+
+    @property
+    def position(self) -> np.ndarray:
+        """Current positions, (num_envs, dim) float64 (a copy)."""
+        return self._hist[:, -1, :].copy()
+
+    @property
+    def steps(self) -> np.ndarray:
+        """Actions taken in the current episode of each env, (num_envs,) int (a copy)."""
+        return self._steps.copy()
+
+    def observation(self) -> np.ndarray:
+        """Current states, (num_envs, obs_dim) float32."""
+        return self._hist.reshape(self.num_envs, -1).astype(np.float32)
+
+    def _draw_starts(self, k: int) -> np.ndarray:
+        spec = self.spec
+        if spec.start_points is None:
+            base = np.broadcast_to(self._center, (k, spec.dim))
+        else:
+            rows = self.rng.integers(0, spec.start_points.shape[0], size=k)
+            base = spec.start_points[rows]
+        if spec.start_noise > 0.0:
+            return base + self.rng.normal(0.0, spec.start_noise, size=(k, spec.dim))
+        return np.array(base, dtype=np.float64)
+
+    def reset(self, mask: np.ndarray | None = None, starts: np.ndarray | None = None) -> np.ndarray:
+        """Reset the envs where ``mask`` is True (all when None) and return all observations.
+
+        ``starts`` (k, dim), k = number of envs reset, gives their start points explicitly
+        (no start noise is added then).
+        """
+        n, d = self.num_envs, self.spec.dim
+        if mask is None:
+            idx = np.arange(n)
+        else:
+            mask = np.asarray(mask)
+            if mask.dtype != np.bool_ or mask.shape != (n,):
+                raise ValueError(f"mask must be a bool array of shape ({n},), got {mask.dtype} {mask.shape}")
+            idx = np.flatnonzero(mask)
+        k = idx.size
+        if starts is None:
+            p0 = self._draw_starts(k) if k else np.zeros((0, d))
+        else:
+            p0 = np.asarray(starts, dtype=np.float64)
+            if p0.shape != (k, d):
+                raise ValueError(f"starts must have shape ({k}, {d}) (one row per env reset), got {p0.shape}")
+            if not np.all(np.isfinite(p0)):
+                raise ValueError("starts must be finite")
+        if k:
+            self._hist[idx] = p0[:, None, :]
+            self._steps[idx] = 0
+        return self.observation()
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Apply raw actions (num_envs, dim); return (observations after the step, done)."""
+        spec = self.spec
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.shape != (self.num_envs, spec.dim):
+            raise ValueError(f"actions must have shape ({self.num_envs}, {spec.dim}), got {actions.shape}")
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("actions must be finite")
+        move = spec.effective_action(actions)
+        if spec.action_rule == "direction":
+            move = spec.speed * move
+        if spec.step_noise > 0.0:
+            move = move + self.rng.normal(0.0, spec.step_noise, size=move.shape)
+        new_pos = self._hist[:, -1, :] + move
+        self._hist[:, :-1, :] = self._hist[:, 1:, :].copy()
+        self._hist[:, -1, :] = new_pos
+        self._steps += 1
+        out = np.any((new_pos <= self._low) | (new_pos >= self._high), axis=1)
+        done = out | (self._steps >= spec.max_steps)
+        return self.observation(), done
+
+
+# ---------------------------------------------------------------------------------------------
+# Experts
+# ---------------------------------------------------------------------------------------------
+
+#: Mode labels of the circle experts (index = label).
+CIRCLE_MODE_NAMES = ("small_ccw", "large_ccw", "lower_cw")
+#: Mode labels of the traffic experts (index = label).
+TRAFFIC_MODE_NAMES = ("forward", "left", "right")
+EXPERT_MODE_NAMES = {"circle": CIRCLE_MODE_NAMES, "traffic": TRAFFIC_MODE_NAMES}
+
+#: Length of the chord between the projected position and the expert's target point.
+CHORD_LENGTH = 0.01
+
+# (centre, radius, +1 counter-clockwise / -1 clockwise)
+_CIRCLE_PATHS = (
+    ((0.0, 0.1), 0.1, 1.0),
+    ((0.0, 0.4), 0.4, 1.0),
+    ((0.0, -0.3), 0.3, -1.0),
+)
+
+_TRAFFIC_FORWARD_GOAL = (1.1, 0.0)
+_TRAFFIC_TURN_START_X = 0.16
+_TRAFFIC_TURN_RADIUS = 0.535
+_TRAFFIC_TURN_CENTER_Y = 0.5
+_TRAFFIC_TURN_END_Y = 0.3
+_TRAFFIC_EXIT_GOAL = (0.6, 0.6)
+
+# traffic phases (left/right experts): only ever increase
+PHASE_STRAIGHT, PHASE_TURNING, PHASE_HEADING = 0, 1, 2
+
+
+def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(v, axis=1, keepdims=True)
+    small = norm < 1e-12
+    return np.where(small, fallback, v / np.where(small, 1.0, norm))
+
+
+def _chord_ahead(positions: np.ndarray, center, radius: float, sign: float) -> np.ndarray:
+    """Unit vectors from each position to the point one chord ahead on the circle."""
+    c = np.asarray(center, dtype=np.float64)
+    rel = positions - c
+    # a position exactly at the centre has no projection: take the circle point below it
+    radial = _unit(rel, np.array([0.0, -1.0]))
+    angle = sign * 2.0 * math.asin(CHORD_LENGTH / (2.0 * radius))
+    cos_a, sin_a = math.cos(angle), math.sin(angle)
+    rotated = np.stack(
+        [cos_a * radial[:, 0] - sin_a * radial[:, 1], sin_a * radial[:, 0] + cos_a * radial[:, 1]],
+        axis=1,
+    )
+    target = c + radius * rotated
+    # tangent in the travel direction, used if the target coincides with the position
+    tangent = sign * np.stack([-radial[:, 1], radial[:, 0]], axis=1)
+    return _unit(target - positions, tangent)
+
+
+def _towards(positions: np.ndarray, goal) -> np.ndarray:
+    return _unit(np.asarray(goal, dtype=np.float64) - positions, np.array([1.0, 0.0]))
+
+
+def _check_mode(spec_name: str, mode: int) -> None:
+    if spec_name not in EXPERT_MODE_NAMES:
+        raise ValueError(f"no experts for environment {spec_name!r}; allowed: {', '.join(BUILTIN_ENVS)}")
+    names = EXPERT_MODE_NAMES[spec_name]
+    if isinstance(mode, bool) or not isinstance(mode, numbers.Integral) or not 0 <= mode < len(names):
+        raise ValueError(f"{spec_name} expert mode must be an integer in [0, {len(names) - 1}], got {mode!r}")
+
+
+def initial_phase(num_envs: int) -> np.ndarray:
+    """Phase state of freshly reset experts."""
+    return np.zeros(num_envs, dtype=np.int64)
+
+
+def expert_actions(
+    spec_name: str, mode: int, positions: np.ndarray, phase: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Expert actions for a batch of positions (n, 2).
+
+    Returns ``(actions (n, 2) unit vectors, new phase (n,))``.  ``phase`` is the per-env phase
+    of the traffic turning experts (0 straight, 1 turning, 2 heading out; start from
+    :func:`initial_phase`); the circle experts and the forward expert ignore it and return it
+    unchanged.  The input phase array is not modified.
+    """
+    _check_mode(spec_name, mode)
+    positions = np.asarray(positions, dtype=np.float64)
+    if positions.ndim != 2 or positions.shape[1] != 2:
+        raise ValueError(f"positions must have shape (n, 2), got {positions.shape}")
+    n = positions.shape[0]
+    phase = initial_phase(n) if phase is None else np.array(phase, dtype=np.int64)
+    if phase.shape != (n,):
+        raise ValueError(f"phase must have shape ({n},), got {phase.shape}")
+
+    if spec_name == "circle":
+        center, radius, sign = _CIRCLE_PATHS[mode]
+        return _chord_ahead(positions, center, radius, sign), phase
+
+    if mode == 0:  # forward
+        return _towards(positions, _TRAFFIC_FORWARD_GOAL), phase
+
+    # left (mode 1) or its mirror image right (mode 2): work in the left expert's frame
+    flip = 1.0 if mode == 1 else -1.0
+    p = positions * np.array([1.0, flip])
+    phase = np.where((phase == PHASE_STRAIGHT) & (p[:, 0] > _TRAFFIC_TURN_START_X), PHASE_TURNING, phase)
+    phase = np.where((phase == PHASE_TURNING) & (p[:, 1] >= _TRAFFIC_TURN_END_Y), PHASE_HEADING, phase)
+    straight = np.broadcast_to(np.array([1.0, 0.0]), p.shape)
+    turning = _chord_ahead(p, (0.0, _TRAFFIC_TURN_CENTER_Y), _TRAFFIC_TURN_RADIUS, 1.0)
+    heading = _towards(p, _TRAFFIC_EXIT_GOAL)
+    which = phase[:, None]
+    a = np.where(which == PHASE_STRAIGHT, straight, np.where(which == PHASE_TURNING, turning, heading))
+    return a * np.array([1.0, flip]), phase
+
+
+class Expert:
+    """A batch of ``num_envs`` experts of one mode, holding the traffic phase state."""
+
+    def __init__(self, spec_name: str, mode: int, num_envs: int):
+        _check_mode(spec_name, mode)
+        self.spec_name = spec_name
+        self.mode = int(mode)
+        self.phase = initial_phase(num_envs)
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        """Return the experts where ``mask`` is True (all when None) to their first phase."""
+        if mask is None:
+            self.phase[:] = PHASE_STRAIGHT
+        else:
+            self.phase[np.asarray(mask, dtype=bool)] = PHASE_STRAIGHT
+
+    def __call__(self, positions: np.ndarray) -> np.ndarray:
+        """Actions (n, 2) for the current positions; advances the phase state."""
+        actions, self.phase = expert_actions(self.spec_name, self.mode, positions, self.phase)
+        return actions

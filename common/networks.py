@@ -1,0 +1,232 @@
+"""Networks of mmgail (paper appendix B): 3-layer MLPs with 128 hidden units and ReLU.
+
+- :class:`Policy`: diagonal Gaussian pi(a | s, z) with a learned, state-independent log-std.
+- :class:`ValueNet`: V(s, z), the discriminator's shape without the sigmoid.
+- :class:`Discriminator`: D(s, a | z), the probability that (s, a) comes from the EXPERT
+  (``logits_expert_is_high``), with a VAIL Gaussian bottleneck or, as a switch, plain GAIL.
+- :class:`Encoder`: q(z | window) over a flattened window of expert (s, a) steps; outputs a mean
+  and a log-variance.
+
+Inputs are standardized with fixed statistics of the expert data (:class:`Normalizer`), stored
+as buffers so they travel with the weights. The policy's Gaussian lives in the standardized
+action space: ``log_prob`` and ``entropy`` are taken there, on both actor and learner.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+def mlp(inp: int, hidden: int, out: int, layers: int = 3) -> nn.Sequential:
+    """``layers`` fully connected layers, ReLU after all but the last."""
+    mods: list[nn.Module] = []
+    width = inp
+    for _ in range(layers - 1):
+        mods += [nn.Linear(width, hidden), nn.ReLU()]
+        width = hidden
+    mods.append(nn.Linear(width, out))
+    return nn.Sequential(*mods)
+
+
+class Normalizer(nn.Module):
+    """Fixed per-feature standardization (x - mean) / std with statistics from expert data."""
+
+    def __init__(self, mean: np.ndarray, std: np.ndarray) -> None:
+        super().__init__()
+        std = np.where(np.asarray(std) < 1e-6, 1.0, std)
+        self.register_buffer("mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(np.asarray(std), dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean) / self.std
+
+    def inverse(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.std + self.mean
+
+
+@dataclass(frozen=True)
+class Dims:
+    obs_dim: int
+    act_dim: int
+    latent_dim: int
+    window: int
+    hidden: int
+
+    @property
+    def window_dim(self) -> int:
+        return self.window * (self.obs_dim + self.act_dim)
+
+
+class Policy(nn.Module):
+    def __init__(self, dims: Dims, obs_norm: Normalizer, act_norm: Normalizer, *,
+                 log_std_init: float, log_std_min: float) -> None:
+        super().__init__()
+        self.obs_norm, self.act_norm = obs_norm, act_norm
+        self.net = mlp(dims.obs_dim + dims.latent_dim, dims.hidden, dims.act_dim)
+        self.log_std = nn.Parameter(torch.full((dims.act_dim,), float(log_std_init)))
+        self.log_std_min = float(log_std_min)
+
+    def clamped_log_std(self) -> torch.Tensor:
+        return self.log_std.clamp(min=self.log_std_min, max=2.0)
+
+    def distribution(self, obs: torch.Tensor, z: torch.Tensor) -> torch.distributions.Normal:
+        """Gaussian over STANDARDIZED actions."""
+        mean = self.net(torch.cat([self.obs_norm(obs), z], dim=-1))
+        return torch.distributions.Normal(mean, self.clamped_log_std().exp().expand_as(mean), validate_args=False)
+
+    def log_prob(self, obs: torch.Tensor, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a | s, z) of raw actions, summed over action dimensions (standardized space)."""
+        return self.distribution(obs, z).log_prob(self.act_norm(actions)).sum(-1)
+
+    def mean_action(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.act_norm.inverse(self.net(torch.cat([self.obs_norm(obs), z], dim=-1)))
+
+
+class ValueNet(nn.Module):
+    def __init__(self, dims: Dims, obs_norm: Normalizer) -> None:
+        super().__init__()
+        self.obs_norm = obs_norm
+        self.net = mlp(dims.obs_dim + dims.latent_dim, dims.hidden, 1)
+
+    def forward(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([self.obs_norm(obs), z], dim=-1)).squeeze(-1)
+
+
+class Discriminator(nn.Module):
+    """D(s, a | z) = sigmoid(logit); the logit is high for EXPERT samples.
+
+    kind='vail': a Gaussian bottleneck u ~ N(mu(s,a,z), sigma(s,a,z)) feeds a linear head;
+    training samples u, rewards use u = mu. kind='gail': one MLP straight to the logit.
+    """
+
+    def __init__(self, dims: Dims, obs_norm: Normalizer, act_norm: Normalizer, *,
+                 kind: str, bottleneck: int) -> None:
+        super().__init__()
+        if kind not in ("vail", "gail"):
+            raise ValueError(f"discriminator kind={kind!r}; expected 'vail' or 'gail'")
+        self.kind = kind
+        self.obs_norm, self.act_norm = obs_norm, act_norm
+        inp = dims.obs_dim + dims.act_dim + dims.latent_dim
+        if kind == "vail":
+            self.body = mlp(inp, dims.hidden, 2 * bottleneck)
+            self.head = nn.Linear(bottleneck, 1)
+        else:
+            self.body = mlp(inp, dims.hidden, 1)
+            self.head = None
+
+    def _features(self, obs, actions, z) -> torch.Tensor:
+        return torch.cat([self.obs_norm(obs), self.act_norm(actions), z], dim=-1)
+
+    def logits_expert_is_high(self, obs, actions, z, *, sample: bool,
+                              generator: torch.Generator | None = None):
+        """Returns (logits, kl) where kl is KL(E(u|s,a,z) || N(0,I)) per sample (zeros for gail)."""
+        h = self.body(self._features(obs, actions, z))
+        if self.head is None:
+            return h.squeeze(-1), torch.zeros(h.shape[0], device=h.device)
+        mu, logvar = h.chunk(2, dim=-1)
+        logvar = logvar.clamp(-20.0, 5.0)
+        if sample:
+            noise = torch.randn(mu.shape, generator=generator, device=mu.device)
+            u = mu + (0.5 * logvar).exp() * noise
+        else:
+            u = mu
+        kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(-1)
+        return self.head(u).squeeze(-1), kl
+
+
+class Encoder(nn.Module):
+    """q(z | window): a window is ``window`` consecutive (s, a) steps, flattened step-major."""
+
+    def __init__(self, dims: Dims, obs_norm: Normalizer, act_norm: Normalizer) -> None:
+        super().__init__()
+        self.dims = dims
+        self.obs_norm, self.act_norm = obs_norm, act_norm
+        self.net = mlp(dims.window_dim, dims.hidden, 2 * dims.latent_dim)
+
+    def forward(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        d = self.dims
+        w = windows.view(windows.shape[0], d.window, d.obs_dim + d.act_dim)
+        obs = self.obs_norm(w[..., : d.obs_dim])
+        act = self.act_norm(w[..., d.obs_dim:])
+        h = self.net(torch.cat([obs, act], dim=-1).flatten(1))
+        mu, logvar = h.chunk(2, dim=-1)
+        return mu, logvar.clamp(-20.0, 5.0)
+
+
+class Nets(nn.Module):
+    """All learner networks, sharing the normalizers."""
+
+    def __init__(self, dims: Dims, *, obs_mean, obs_std, act_mean, act_std, log_std_init: float,
+                 log_std_min: float, disc_kind: str, vail_dim: int) -> None:
+        super().__init__()
+        self.dims = dims
+        obs_norm = Normalizer(obs_mean, obs_std)
+        act_norm = Normalizer(act_mean, act_std)
+        self.policy = Policy(dims, obs_norm, act_norm, log_std_init=log_std_init, log_std_min=log_std_min)
+        self.value = ValueNet(dims, obs_norm)
+        self.disc = Discriminator(dims, obs_norm, act_norm, kind=disc_kind, bottleneck=vail_dim)
+        self.encoder = Encoder(dims, obs_norm, act_norm)
+
+    def actor_weights(self) -> dict[str, np.ndarray]:
+        """What an actor needs to act: policy and encoder, as float32 numpy arrays."""
+        out = {}
+        for prefix, mod in (("policy", self.policy), ("encoder", self.encoder)):
+            for k, v in mod.state_dict().items():
+                out[f"{prefix}.{k}"] = v.detach().cpu().numpy().astype(np.float32, copy=True)
+        out["policy.log_std"] = self.policy.clamped_log_std().detach().cpu().numpy().astype(np.float32)
+        return out
+
+
+def parameter_bytes(module: nn.Module) -> int:
+    return sum(p.numel() * p.element_size() for p in module.parameters())
+
+
+# --- numpy inference (actors need no torch) ------------------------------------------------
+def _np_mlp(weights: dict[str, np.ndarray], prefix: str, x: np.ndarray) -> np.ndarray:
+    idx = sorted({int(k[len(prefix):].split(".")[0]) for k in weights
+                  if k.startswith(prefix) and k.endswith(".weight")})
+    for j, i in enumerate(idx):
+        x = x @ weights[f"{prefix}{i}.weight"].T + weights[f"{prefix}{i}.bias"]
+        if j < len(idx) - 1:
+            np.maximum(x, 0.0, out=x)
+    return x
+
+
+class NumpyActorModel:
+    """Policy and encoder forward passes in numpy from :meth:`Nets.actor_weights`."""
+
+    def __init__(self, weights: dict[str, np.ndarray], *, obs_dim: int, act_dim: int,
+                 latent_dim: int, window: int) -> None:
+        self.w = weights
+        self.obs_dim, self.act_dim, self.latent_dim, self.window = obs_dim, act_dim, latent_dim, window
+        self.obs_mean, self.obs_std = weights["policy.obs_norm.mean"], weights["policy.obs_norm.std"]
+        self.act_mean, self.act_std = weights["policy.act_norm.mean"], weights["policy.act_norm.std"]
+        self.log_std = weights["policy.log_std"]
+        self.std = np.exp(self.log_std)
+
+    def encode(self, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = windows.shape[0]
+        w = windows.reshape(n, self.window, self.obs_dim + self.act_dim)
+        obs = (w[..., : self.obs_dim] - self.obs_mean) / self.obs_std
+        act = (w[..., self.obs_dim:] - self.act_mean) / self.act_std
+        h = _np_mlp(self.w, "encoder.net.", np.concatenate([obs, act], -1).reshape(n, -1).astype(np.float32))
+        mu, logvar = h[:, : self.latent_dim], np.clip(h[:, self.latent_dim:], -20.0, 5.0)
+        return mu, logvar
+
+    def act(self, obs: np.ndarray, z: np.ndarray, rng: np.random.Generator | None,
+            deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """Returns (raw actions, log-probs in the standardized space)."""
+        x = np.concatenate([(obs - self.obs_mean) / self.obs_std, z], -1).astype(np.float32)
+        mean = _np_mlp(self.w, "policy.net.", x)
+        if deterministic or rng is None:
+            u = mean
+        else:
+            u = mean + self.std * rng.standard_normal(mean.shape).astype(np.float32)
+        logp = (-0.5 * ((u - mean) / self.std) ** 2 - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return u * self.act_std + self.act_mean, logp.astype(np.float32)

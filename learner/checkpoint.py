@@ -1,0 +1,95 @@
+"""Atomic, keep-last-N checkpoints in ``RUN_DIR/checkpoints``.
+
+A checkpoint is written to a temporary file in the same directory, fsynced, then
+``os.replace``d into place, so a crash leaves either the old set or the new one, never half a
+file under a checkpoint name. Loading uses ``torch.load(weights_only=True)``; a truncated or
+foreign file is refused with a message and the next older one is tried.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+
+import torch
+
+FORMAT = "mmgail-checkpoint-v1"
+_NAME = re.compile(r"^ckpt_(\d{8})\.pt$")
+
+
+class CheckpointError(RuntimeError):
+    pass
+
+
+def checkpoint_dir(run_dir: str | Path) -> Path:
+    return Path(run_dir) / "checkpoints"
+
+
+def list_checkpoints(run_dir: str | Path) -> list[Path]:
+    """Checkpoint files, oldest first (by iteration in the name)."""
+    d = checkpoint_dir(run_dir)
+    if not d.is_dir():
+        return []
+    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _NAME.match(p.name))]
+    return [p for _, p in sorted(found)]
+
+
+def save_checkpoint(run_dir: str | Path, iteration: int, payload: dict, *, keep: int) -> Path:
+    d = checkpoint_dir(run_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    final = d / f"ckpt_{iteration:08d}.pt"
+    tmp = d / f".tmp_{final.name}.{os.getpid()}"
+    data = {"format": FORMAT, "iteration": int(iteration), **payload}
+    try:
+        with open(tmp, "wb") as fh:
+            torch.save(data, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    _fsync_dir(d)
+    for old in list_checkpoints(run_dir)[:-keep]:
+        old.unlink(missing_ok=True)
+    return final
+
+
+def read_checkpoint(path: Path) -> dict:
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated, corrupt or not a torch file at all
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an mmgail checkpoint (format {data.get('format') if isinstance(data, dict) else type(data).__name__!r})")
+    return data
+
+
+def load_latest(run_dir: str | Path, *, warn=lambda msg: print(msg, file=sys.stderr)) -> tuple[Path, dict]:
+    """The newest checkpoint that reads back; older ones are tried when a newer one is broken."""
+    paths = list_checkpoints(run_dir)
+    if not paths:
+        raise CheckpointError(f"{run_dir}: no checkpoints in {checkpoint_dir(run_dir)}")
+    errors = []
+    for p in reversed(paths):
+        try:
+            return p, read_checkpoint(p)
+        except CheckpointError as exc:
+            errors.append(str(exc))
+            warn(f"warning: skipping checkpoint: {exc}")
+    raise CheckpointError(f"{run_dir}: no usable checkpoint:\n  " + "\n  ".join(errors))
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)

@@ -1,0 +1,154 @@
+"""The ``mmgail`` command line: train, eval, generate, demos."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from common.config import ConfigError, TrainConfig, describe_keys
+
+
+class UserError(Exception):
+    """An error the user can fix; printed without a traceback."""
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    from common.demos import DemoFileError
+    from learner.checkpoint import CheckpointError
+    from learner.inline import RunDirError
+    return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, FileNotFoundError)
+
+
+def _parse_z(text: str) -> list[list[float]]:
+    rows = []
+    for part in text.split(";"):
+        try:
+            rows.append([float(v) for v in part.split(",") if v.strip()])
+        except ValueError:
+            raise UserError(f"--z {text!r}: expected comma-separated numbers, e.g. 0.3,-1.2 (several codes: ';')") from None
+    if not rows or any(len(r) != len(rows[0]) or not r for r in rows):
+        raise UserError(f"--z {text!r}: every code needs the same number of values")
+    return rows
+
+
+def cmd_train(args) -> int:
+    if args.resume:
+        run_dir = Path(args.resume)
+        cfg_file = run_dir / "config.toml"
+        if not cfg_file.is_file():
+            raise UserError(f"--resume {run_dir}: no config.toml there; is it a run directory?")
+        cfg = TrainConfig.load(cfg_file, args.set, iterations=args.iterations)
+    else:
+        cfg = TrainConfig.load(args.config, args.set, env=args.env, iterations=args.iterations,
+                               seed=args.seed, runtime=args.runtime)
+        run_dir = Path(args.out) if args.out else Path("runs") / f"{Path(cfg.env).stem}-seed{cfg.seed}"
+    if cfg.runtime == "ray":
+        raise UserError("--runtime ray is not available yet (the distributed runtime is being built); "
+                        "use --runtime inline")
+    from learner.inline import train_inline
+    train_inline(cfg, run_dir, resume=bool(args.resume))
+    print(f"evaluate with: mmgail eval {run_dir}")
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from learner.evaluate import evaluate_run, load_run
+    run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: no such run directory")
+    run = load_run(run_dir)
+    log = (lambda m: print(m, file=sys.stderr))
+    result = evaluate_run(run, trajectories=args.trajectories, samples=args.samples, seed=args.seed,
+                          figures_dir=None if args.no_figures else run_dir, log=log)
+    text = json.dumps(result, indent=2)
+    (run_dir / "eval.json").write_text(text + "\n")
+    print(text)
+    return 0
+
+
+def cmd_generate(args) -> int:
+    import numpy as np
+    from learner.evaluate import generate, load_run
+    run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        raise UserError(f"{run_dir}: no such run directory")
+    run = load_run(run_dir)
+    z = np.asarray(_parse_z(args.z), dtype=np.float64)
+    if z.shape[1] != run.cfg.latent_dim:
+        raise UserError(f"--z has {z.shape[1]} values per code; this run's latent dimension is {run.cfg.latent_dim}")
+    if args.steps is not None and args.steps < 1:
+        raise UserError(f"--steps {args.steps}: must be >= 1")
+    out = Path(args.out) if args.out else run_dir / "generated"
+    info = generate(run, z, steps=args.steps, out_npz=out.with_suffix(".npz"), out_png=out.with_suffix(".png"),
+                    seed=args.seed)
+    print(json.dumps(info, indent=2))
+    return 0
+
+
+def cmd_demos(args) -> int:
+    from common.demos import generate_experts, save_demos
+    if args.env not in ("circle", "traffic"):
+        raise UserError(f"--env {args.env!r}: demos can be generated for 'circle' or 'traffic'")
+    if args.per_mode < 1:
+        raise UserError(f"--per-mode {args.per_mode}: must be >= 1")
+    es = generate_experts(args.env, args.per_mode, args.seed)
+    save_demos(es, args.out)
+    print(json.dumps({"out": str(args.out), "env": args.env, "trajectories": es.num_trajectories,
+                      "per_mode": args.per_mode, "seed": args.seed, "digest": es.digest()}, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mmgail", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train a model", formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="config keys (--set key=value or in FILE.toml):\n" + describe_keys())
+    t.add_argument("--config", metavar="FILE.toml", help="TOML file with config keys")
+    t.add_argument("--env", help="circle | traffic | PATH.npz (default: circle)")
+    t.add_argument("--out", metavar="RUN_DIR", help="run directory (default: runs/<env>-seed<seed>)")
+    t.add_argument("--iterations", type=int, help="PPO iterations (default 3000)")
+    t.add_argument("--seed", type=int, help="seed (default 0)")
+    t.add_argument("--runtime", choices=("inline", "ray"), help="inline (one process) or ray")
+    t.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
+    t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
+    t.set_defaults(func=cmd_train)
+
+    e = sub.add_parser("eval", help="evaluate a run: prints JSON, writes figures into the run directory")
+    e.add_argument("run_dir")
+    e.add_argument("--trajectories", type=int, help="held-out trajectories (default: the run's eval_trajectories)")
+    e.add_argument("--samples", type=int, help="samples per trajectory (default: the run's eval_samples)")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--no-figures", action="store_true")
+    e.set_defaults(func=cmd_eval)
+
+    g = sub.add_parser("generate", help="generate trajectories for given latent codes")
+    g.add_argument("run_dir")
+    g.add_argument("--z", required=True, help="latent code, e.g. 0.3,-1.2 (several: '0,0;1,1')")
+    g.add_argument("--steps", type=int, help="steps to generate (default: the task's episode length)")
+    g.add_argument("--out", help="output path without suffix (default: RUN_DIR/generated)")
+    g.add_argument("--seed", type=int, default=0)
+    g.set_defaults(func=cmd_generate)
+
+    d = sub.add_parser("demos", help="write a built-in task's expert demonstrations to .npz")
+    d.add_argument("--env", default="circle")
+    d.add_argument("--out", default="demos.npz")
+    d.add_argument("--per-mode", type=int, default=1024)
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=cmd_demos)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except _user_errors() as exc:
+        print(f"mmgail {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

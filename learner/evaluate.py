@@ -1,0 +1,249 @@
+"""``mmgail eval`` and ``mmgail generate``: R-MSE, S-MSE, mode coverage, latent silhouette, and
+the reconstruction / latent-space / interpolation figures.
+
+Protocol (DESIGN.md, "Evaluation"): positions are normalized per dimension by the min/max of the
+TRAINING expert demonstrations. The held-out set (same experts, another seed, or the held-out
+share of a user's file) is never seen by training. For each held-out trajectory, generated
+trajectories start from its first point; one that stops early is padded with its last point.
+- R-MSE: ``eval_samples`` reconstructions per held-out trajectory with z ~ q(z | a random window
+  of it); the closest one counts; averaged over trajectories.
+- S-MSE: ``eval_samples`` codes z ~ N(0, I), the same set for every held-out trajectory; the
+  closest rollout counts; averaged.
+- mode coverage: prior sample j, rolled out from held-out trajectory j's start, takes the mode
+  of the nearest held-out expert trajectory; share per mode.
+- silhouette: of encoder means of held-out windows, by mode label.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common.config import TrainConfig
+from common.envs import KinematicSpec, KinematicVecEnv
+from common.networks import Nets
+from learner import figures, metrics
+from learner.checkpoint import load_latest
+from learner.sampler import ExpertArrays, build_expert_arrays
+from learner.task import Task, load_task
+from learner.update import build_nets
+
+MAX_BATCH = 8192  # rollouts stepped together
+
+
+@dataclass
+class LoadedRun:
+    run_dir: Path
+    cfg: TrainConfig
+    task: Task
+    nets: Nets
+    checkpoint: Path
+    iteration: int
+
+
+def load_run(run_dir: str | Path, *, cfg_overrides: dict | None = None) -> LoadedRun:
+    run_dir = Path(run_dir)
+    path, state = load_latest(run_dir)
+    cfg = TrainConfig.from_mapping(state["config"], origin=str(path))
+    if cfg_overrides:
+        cfg = cfg.replace(**cfg_overrides)
+    task = load_task(cfg)
+    if state.get("expert_digest") != task.train.digest():
+        raise RuntimeError(f"{path}: the expert set rebuilt from the config differs from the one trained on")
+    expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
+    nets = build_nets(cfg, task.spec, expert)
+    nets.load_state_dict(state["learner"]["nets"])
+    nets.eval()
+    return LoadedRun(run_dir, cfg, task, nets, path, int(state["iteration"]))
+
+
+@torch.no_grad()
+def rollout_positions(nets: Nets, spec: KinematicSpec, z: np.ndarray, starts: np.ndarray, steps: int, *,
+                      deterministic: bool, rng: np.random.Generator) -> np.ndarray:
+    """Roll out the policy for ``steps`` steps from each start with each z (row-paired).
+
+    Returns positions (K, steps+1, dim); after an episode ends its last point is repeated.
+    """
+    K = len(z)
+    env = KinematicVecEnv(spec, K, rng)
+    obs = env.reset(starts=np.asarray(starts, dtype=np.float64))
+    out = np.empty((K, steps + 1, spec.dim), dtype=np.float64)
+    out[:, 0] = env.position
+    alive = np.ones(K, dtype=bool)
+    zt = torch.as_tensor(z, dtype=torch.float32)
+    for t in range(steps):
+        o = torch.from_numpy(obs)
+        if deterministic:
+            a = nets.policy.mean_action(o, zt)
+        else:
+            dist = nets.policy.distribution(o, zt)
+            a = nets.policy.act_norm.inverse(dist.sample())
+        obs, done = env.step(a.numpy().astype(np.float64))
+        pos = env.position
+        out[:, t + 1] = np.where(alive[:, None], pos, out[:, t])
+        alive &= ~done
+        if not alive.any():
+            out[:, t + 2:] = out[:, t + 1: t + 2]
+            break
+    return out
+
+
+@torch.no_grad()
+def encode_windows(nets: Nets, arrays: ExpertArrays, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    mu, logvar = nets.encoder(torch.from_numpy(arrays.window_features(idx)))
+    return mu.numpy(), logvar.numpy()
+
+
+def _window_choice(arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    nwin = np.diff(arrays.window_offsets)[traj]
+    return arrays.window_offsets[traj] + (rng.random(len(traj)) * nwin).astype(np.int64)
+
+
+def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: int | None = None,
+                 seed: int = 0, figures_dir: Path | None = None, log=print) -> dict:
+    cfg, task, nets, spec = run.cfg, run.task, run.nets, run.task.spec
+    rng = np.random.default_rng([seed, 2024])
+    n_gt = min(trajectories or cfg.eval_trajectories, task.heldout.num_trajectories)
+    K = samples or cfg.eval_samples
+    held = task.heldout
+    if held.modes is not None:   # keep the modes balanced when taking a subset
+        rank = np.empty(held.num_trajectories, dtype=np.int64)
+        for m in np.unique(held.modes):
+            where = np.flatnonzero(held.modes == m)
+            rank[where] = np.arange(len(where))
+        order = np.lexsort((held.modes, rank))   # round robin over modes
+        held = held.subset(np.sort(order[:n_gt]))
+    else:
+        held = held.subset(np.arange(n_gt))
+    low, high = metrics.position_bounds(list(task.train.positions))
+    gts = [metrics.normalize(p, low, high) for p in held.positions]
+    starts = np.stack([p[0] for p in held.positions])
+    arrays = build_expert_arrays(held, window=cfg.window, history=spec.history)
+    latent = cfg.latent_dim
+    det = cfg.eval_deterministic
+    per_chunk = max(1, MAX_BATCH // K)
+
+    log(f"evaluating {run.checkpoint.name} (iteration {run.iteration}) on {n_gt} held-out trajectories x {K} samples")
+    # R-MSE ------------------------------------------------------------------------------------
+    acc_r = metrics.MinMseAccumulator(gts)
+    for c0 in range(0, n_gt, per_chunk):
+        ids = np.arange(c0, min(n_gt, c0 + per_chunk))
+        traj = np.repeat(ids, K)
+        mu, logvar = encode_windows(nets, arrays, _window_choice(arrays, traj, rng))
+        z = mu + np.exp(0.5 * logvar) * rng.standard_normal(mu.shape)
+        steps = max(len(gts[i]) for i in ids) - 1
+        pos = rollout_positions(nets, spec, z, starts[traj], steps, deterministic=det, rng=rng)
+        pos = metrics.normalize(pos, low, high)
+        for j, i in enumerate(ids):
+            acc_r.update(np.full(K, i), pos[j * K:(j + 1) * K])
+    r_mse = acc_r.mean()
+    # S-MSE and mode coverage -------------------------------------------------------------------
+    z_prior = rng.standard_normal((K, latent))
+    acc_s = metrics.MinMseAccumulator(gts)
+    cover_samples = []
+    for c0 in range(0, n_gt, per_chunk):
+        ids = np.arange(c0, min(n_gt, c0 + per_chunk))
+        traj = np.repeat(ids, K)
+        z = np.tile(z_prior, (len(ids), 1))
+        steps = max(len(gts[i]) for i in ids) - 1
+        pos = metrics.normalize(rollout_positions(nets, spec, z, starts[traj], steps, deterministic=det, rng=rng),
+                                low, high)
+        for j, i in enumerate(ids):
+            block = pos[j * K:(j + 1) * K]
+            acc_s.update(np.full(K, i), block)
+            if i < K:
+                cover_samples.append(metrics.align(block[i], len(gts[i])))
+    s_mse = acc_s.mean()
+    result: dict = {
+        "checkpoint": str(run.checkpoint), "iteration": run.iteration, "env": cfg.env,
+        "heldout_trajectories": n_gt, "samples": K, "deterministic_policy": det,
+        "r_mse": r_mse, "s_mse": s_mse, "r_mse_x1e3": r_mse * 1e3, "s_mse_x1e3": s_mse * 1e3,
+    }
+    # latent codes of held-out windows -------------------------------------------------------------
+    per_traj = 8
+    wtraj = np.repeat(np.arange(n_gt), per_traj)
+    means, _ = encode_windows(nets, arrays, _window_choice(arrays, wtraj, rng))
+    wmodes = held.modes[wtraj] if held.modes is not None else None
+    if held.modes is not None:
+        names = list(held.mode_names or [str(m) for m in range(int(held.modes.max()) + 1)])
+        sample_modes = metrics.nearest_mode(cover_samples, gts, held.modes)
+        cov = metrics.mode_coverage(sample_modes, len(names))
+        result["mode_coverage"] = {names[m]: cov[m] for m in range(len(names))}
+        result["min_mode_share"] = min(cov)
+        result["silhouette"] = metrics.silhouette(means, wmodes) if len(np.unique(wmodes)) > 1 else None
+    else:
+        names = None
+        result["mode_coverage"] = None
+        result["silhouette"] = None
+
+    if figures_dir is not None:
+        result["figures"] = _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high,
+                                     figures_dir, rng)
+    return result
+
+
+def _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, out: Path, rng) -> list[str]:
+    cfg, nets, spec = run.cfg, run.nets, run.task.spec
+    out.mkdir(parents=True, exist_ok=True)
+    det = cfg.eval_deterministic
+    env_name = Path(cfg.env).stem
+    # Fig. 5: reconstructions (z = mean code of a window), a few per mode
+    if held.modes is not None:
+        pick = np.concatenate([np.flatnonzero(held.modes == m)[:3] for m in np.unique(held.modes)])
+    else:
+        pick = np.arange(min(9, len(gts)))
+    mu, _ = encode_windows(nets, arrays, _window_choice(arrays, pick, rng))
+    steps = max(len(held.positions[i]) for i in pick) - 1
+    rec = rollout_positions(nets, spec, mu, starts[pick], steps, deterministic=det, rng=rng)
+    paths = []
+    p = out / "fig5_reconstruction.png"
+    figures.plot_reconstructions(p, [held.positions[i] for i in pick],
+                                 [metrics.align(r, len(held.positions[i])) for r, i in zip(rec, pick)],
+                                 held.modes[pick] if held.modes is not None else None, names,
+                                 f"{env_name}: reconstructions (iteration {run.iteration})")
+    paths.append(str(p))
+    # Fig. 6: latent space
+    p = out / "fig6_latent.png"
+    figures.plot_latent(p, means, wmodes, names, f"{env_name}: encoder means of held-out windows")
+    paths.append(str(p))
+    # Fig. 7: interpolation between two codes
+    if held.modes is not None and len(np.unique(wmodes)) >= 2:
+        ms = np.unique(wmodes)
+        z1, z2 = means[wmodes == ms[0]].mean(0), means[wmodes == ms[1]].mean(0)
+    else:
+        d = ((means[:, None] - means[None]) ** 2).sum(-1)
+        i, j = np.unravel_index(np.argmax(d), d.shape)
+        z1, z2 = means[i], means[j]
+    alphas = np.linspace(0, 1, 7)
+    zs = np.stack([(1 - a) * z1 + a * z2 for a in alphas])
+    start = np.repeat(np.asarray(spec.start_center, dtype=np.float64)[None] if spec.start_points is None
+                      else spec.start_points[:1], len(alphas), axis=0)
+    inter = rollout_positions(nets, spec, zs, start, spec.max_steps, deterministic=det, rng=rng)
+    p = out / "fig7_interpolation.png"
+    figures.plot_interpolation(p, list(inter), list(alphas), f"{env_name}: latent interpolation", z1=z1, z2=z2)
+    paths.append(str(p))
+    return paths
+
+
+def generate(run: LoadedRun, z: np.ndarray, *, steps: int | None, out_npz: Path, out_png: Path,
+             seed: int = 0) -> dict:
+    spec = run.task.spec
+    steps = steps or spec.max_steps
+    z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+    if z.shape[1] != run.cfg.latent_dim:
+        raise ValueError(f"--z has {z.shape[1]} values; this run's latent dimension is {run.cfg.latent_dim}")
+    start = (np.asarray(spec.start_center, dtype=np.float64)[None] if spec.start_points is None
+             else spec.start_points[:1])
+    rng = np.random.default_rng(seed)
+    pos = rollout_positions(run.nets, spec, z, np.repeat(start, len(z), axis=0), steps,
+                            deterministic=run.cfg.eval_deterministic, rng=rng)
+    out_npz.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out_npz, positions=pos, z=z)
+    figures.plot_generated(out_png, list(pos), [f"z={np.array2string(zz, precision=2)}" for zz in z],
+                           f"{Path(run.cfg.env).stem}: generated trajectories")
+    return {"npz": str(out_npz), "png": str(out_png), "steps": steps, "z": z.tolist()}

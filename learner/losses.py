@@ -1,0 +1,107 @@
+"""Pure loss functions and GAE. Every function is side-effect free and tested against hand
+computed values (tests/test_losses.py).
+
+Sign convention: the discriminator's logit is high for EXPERT samples; D = sigmoid(logit) is
+the probability that (s, a) came from the expert. The policy reward is -log(1 - D + 1e-8).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.nn import functional as F
+
+
+def gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, last_values: torch.Tensor,
+        gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Generalized advantage estimation over a (T, B) rollout.
+
+    ``dones[t]`` is true when the episode ENDED with step t (no bootstrap through it; the next
+    row starts a new episode). ``last_values`` (B,) is V of the state after the last step,
+    used where the rollout was cut off mid-episode. Returns (advantages, returns), both (T, B).
+    """
+    if rewards.shape != values.shape or rewards.shape != dones.shape:
+        raise ValueError(f"shape mismatch: rewards {tuple(rewards.shape)}, values {tuple(values.shape)}, "
+                         f"dones {tuple(dones.shape)}")
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    notdone = 1.0 - dones.to(rewards.dtype)
+    next_value = last_values
+    running = torch.zeros_like(last_values)
+    for t in range(T - 1, -1, -1):
+        delta = rewards[t] + gamma * next_value * notdone[t] - values[t]
+        running = delta + gamma * lam * notdone[t] * running
+        adv[t] = running
+        next_value = values[t]
+    return adv, adv + values
+
+
+def ppo_clip_loss(logp_new: torch.Tensor, logp_old: torch.Tensor, advantages: torch.Tensor,
+                  clip: float) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The clipped surrogate, negated to be minimized: -mean(min(r A, clip(r, 1-e, 1+e) A))."""
+    ratio = (logp_new - logp_old).exp()
+    surr = torch.minimum(ratio * advantages, ratio.clamp(1.0 - clip, 1.0 + clip) * advantages)
+    with torch.no_grad():
+        stats = {
+            "clip_fraction": ((ratio - 1.0).abs() > clip).float().mean(),
+            "approx_kl": ((ratio - 1.0) - (logp_new - logp_old)).mean(),
+        }
+    return -surr.mean(), stats
+
+
+def value_loss(values: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
+    """0.5 * mean((V - R)^2)."""
+    return 0.5 * (values - returns).pow(2).mean()
+
+
+def reward_from_logits(logits_expert_is_high: torch.Tensor) -> torch.Tensor:
+    """GAIL reward r = -log(1 - D + 1e-8), D = sigmoid(logit)."""
+    return -torch.log(1.0 - torch.sigmoid(logits_expert_is_high) + 1e-8)
+
+
+def discriminator_bce(logits_expert: torch.Tensor, logits_policy: torch.Tensor
+                      ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Binary cross entropy, expert label 1 and policy label 0, each side averaged then summed/2."""
+    le = F.binary_cross_entropy_with_logits(logits_expert, torch.ones_like(logits_expert))
+    lp = F.binary_cross_entropy_with_logits(logits_policy, torch.zeros_like(logits_policy))
+    with torch.no_grad():
+        stats = {"acc_expert": (logits_expert > 0).float().mean(),
+                 "acc_policy": (logits_policy < 0).float().mean()}
+    return 0.5 * (le + lp), stats
+
+
+def gaussian_kl_standard(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu, exp(logvar)) || N(0, I)) per row, summed over the last dimension."""
+    return 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(-1)
+
+
+def vail_loss(bce: torch.Tensor, kl_mean: torch.Tensor, beta: float, info_constraint: float) -> torch.Tensor:
+    """VAIL discriminator objective: BCE + beta * (mean KL - I_c)."""
+    return bce + beta * (kl_mean - info_constraint)
+
+
+def vail_beta_update(beta: float, kl_mean: float, info_constraint: float, step: float) -> float:
+    """Dual ascent on beta: max(0, beta + step * (KL - I_c))."""
+    return max(0.0, beta + step * (kl_mean - info_constraint))
+
+
+def cvae_loss(logp_traj: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor, kl_coef: float
+              ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The negated cVAE objective: NLL + beta_kl * KL.
+
+    ``logp_traj`` (n, k) are log pi(a_t | s_t, z_i) for k steps of the trajectory window i was
+    cut from, with z_i ~ q(z | window_i) reparameterized; NLL is their negated mean.
+    ``mu``/``logvar`` (n, latent) are q's outputs; KL is averaged over windows.
+    """
+    nll = -logp_traj.mean()
+    kl = gaussian_kl_standard(mu, logvar).mean()
+    return nll + kl_coef * kl, {"nll": nll.detach(), "kl": kl.detach()}
+
+
+def contrastive_loss(mu1: torch.Tensor, mu2: torch.Tensor, different: torch.Tensor, margin: float
+                     ) -> torch.Tensor:
+    """Siamese loss mean((1 - Y) d^2 + Y max(0, c - d)^2), d = ||mu1 - mu2||, Y = 1 for windows
+    of DIFFERENT trajectories."""
+    y = different.to(mu1.dtype)
+    sq = (mu1 - mu2).pow(2).sum(-1)
+    d = torch.sqrt(sq + 1e-12)
+    return ((1.0 - y) * sq + y * F.relu(margin - d).pow(2)).mean()

@@ -1,0 +1,484 @@
+"""Evaluation metrics shared by every model (mmgail and the baselines).
+
+Everything here is plain numpy.  A trajectory is an array of positions with
+shape ``(T, d)``.  Positions are normalized per dimension with the min/max of
+the expert set (:func:`position_bounds`, :func:`normalize`); the MSE
+functions expect inputs that are already normalized.
+
+MSE between a ground-truth trajectory ``gt`` (``T`` points) and a generated
+one ``gen`` is the mean over steps and dimensions of
+``(gt - align(gen, T)) ** 2``, where :func:`align` truncates ``gen`` to ``T``
+points or pads it with its last point (a rollout that stopped early).
+
+* R-MSE (:func:`r_mse`): for each held-out trajectory the closest of its own
+  reconstructions, averaged over trajectories.
+* S-MSE (:func:`s_mse`): the same formula applied to samples drawn from the
+  prior and rolled out from each trajectory's start.
+* :class:`MinMseAccumulator`: the same running minimum, fed in chunks.
+* :func:`nearest_mode` / :func:`mode_coverage`: which expert mode each
+  sample is closest to, and the share of samples per mode.
+* :func:`silhouette`: mean silhouette coefficient of encoder means by mode.
+
+Invalid inputs (wrong rank, mismatched shapes or dimensions, empty sets,
+non-finite values) raise ``ValueError`` naming the argument and its shape.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+__all__ = [
+    "position_bounds",
+    "normalize",
+    "align",
+    "trajectory_mse",
+    "min_mse_to_candidates",
+    "r_mse",
+    "s_mse",
+    "nearest_mode",
+    "mode_coverage",
+    "silhouette",
+    "MinMseAccumulator",
+]
+
+# Upper bound on the size (in float64 elements) of temporary difference
+# arrays built by the vectorized code paths (~32 MiB).
+_CHUNK_ELEMENTS = 4_000_000
+
+
+# ---------------------------------------------------------------------------
+# validation helpers
+# ---------------------------------------------------------------------------
+
+
+def _check_finite(arr: np.ndarray, name: str) -> None:
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains non-finite values (shape {arr.shape})")
+
+
+def _as_traj(x, name: str, dim: int | None = None) -> np.ndarray:
+    """Return ``x`` as a float64 ``(T, d)`` array with ``T >= 1``."""
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} is not a numeric array: {exc}") from None
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must have shape (T, d), got shape {arr.shape}")
+    if arr.shape[0] < 1 or arr.shape[1] < 1:
+        raise ValueError(f"{name} must have at least one point and one dimension, got shape {arr.shape}")
+    if dim is not None and arr.shape[1] != dim:
+        raise ValueError(f"{name} has {arr.shape[1]} dimensions, expected {dim} (shape {arr.shape})")
+    _check_finite(arr, name)
+    return arr
+
+
+def _as_traj_list(trajs, name: str, dim: int | None = None) -> list[np.ndarray]:
+    """Validate a non-empty sequence of ``(T_i, d)`` trajectories sharing ``d``."""
+    if isinstance(trajs, np.ndarray) and not (trajs.dtype == object and trajs.ndim == 1):
+        if trajs.ndim != 3:
+            raise ValueError(f"{name} must be a sequence of (T, d) arrays or a (N, T, d) array, got shape {trajs.shape}")
+        trajs = list(trajs)
+    else:
+        try:
+            trajs = list(trajs)
+        except TypeError:
+            raise ValueError(f"{name} must be a sequence of (T, d) arrays") from None
+    if not trajs:
+        raise ValueError(f"{name} is empty")
+    out = []
+    for i, t in enumerate(trajs):
+        arr = _as_traj(t, f"{name}[{i}]", dim)
+        if dim is None:
+            dim = arr.shape[1]
+        out.append(arr)
+    return out
+
+
+def _batch_align(gens: np.ndarray, length: int) -> np.ndarray:
+    """Align a ``(B, T', d)`` batch to ``length`` points (truncate or pad)."""
+    t = gens.shape[1]
+    if t >= length:
+        return gens[:, :length]
+    pad = np.repeat(gens[:, -1:], length - t, axis=1)
+    return np.concatenate([gens, pad], axis=1)
+
+
+def _aligned_stack(cands, length: int, dim: int, name: str) -> np.ndarray:
+    """Turn candidates into a ``(K, length, dim)`` array.
+
+    ``cands`` is either a ``(K, T', dim)`` array or a non-empty sequence of
+    ``(T'_k, dim)`` arrays (lengths may differ).
+    """
+    if isinstance(cands, np.ndarray) and cands.dtype != object:
+        arr = np.asarray(cands, dtype=np.float64)
+        if arr.ndim != 3:
+            raise ValueError(f"{name} must have shape (K, T, d), got shape {arr.shape}")
+        if arr.shape[0] < 1 or arr.shape[1] < 1:
+            raise ValueError(f"{name} must hold at least one candidate with at least one point, got shape {arr.shape}")
+        if arr.shape[2] != dim:
+            raise ValueError(f"{name} has {arr.shape[2]} dimensions, expected {dim} (shape {arr.shape})")
+        _check_finite(arr, name)
+        return _batch_align(arr, length)
+    items = _as_traj_list(cands, name, dim)
+    return np.stack([_batch_align(c[None], length)[0] for c in items])
+
+
+def _mse_to_batch(gt: np.ndarray, batch: np.ndarray) -> np.ndarray:
+    """MSE of ``gt`` (T, d) against each of an aligned ``(K, T, d)`` batch."""
+    k, t, d = batch.shape
+    out = np.empty(k, dtype=np.float64)
+    step = max(1, _CHUNK_ELEMENTS // max(1, t * d))
+    for s in range(0, k, step):
+        diff = batch[s : s + step] - gt[None]
+        out[s : s + step] = np.mean(diff * diff, axis=(1, 2))
+    return out
+
+
+# ---------------------------------------------------------------------------
+# normalization and alignment
+# ---------------------------------------------------------------------------
+
+
+def position_bounds(trajs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-dimension min and max over every point of ``trajs``.
+
+    ``trajs`` is a non-empty sequence of ``(T_i, d)`` arrays (or one
+    ``(N, T, d)`` array).  Returns ``(low, high)``, each of shape ``(d,)``.
+    """
+    items = _as_traj_list(trajs, "trajs")
+    low = np.min([t.min(axis=0) for t in items], axis=0)
+    high = np.max([t.max(axis=0) for t in items], axis=0)
+    return low, high
+
+
+def _bounds(low, high) -> tuple[np.ndarray, np.ndarray]:
+    lo = np.asarray(low, dtype=np.float64)
+    hi = np.asarray(high, dtype=np.float64)
+    if lo.ndim != 1 or hi.shape != lo.shape or lo.size < 1:
+        raise ValueError(f"low and high must be 1-D arrays of equal length, got shapes {lo.shape} and {hi.shape}")
+    _check_finite(lo, "low")
+    _check_finite(hi, "high")
+    if np.any(hi < lo):
+        raise ValueError(f"high must be >= low in every dimension (low={lo}, high={hi})")
+    return lo, hi
+
+
+def normalize(traj, low, high) -> np.ndarray:
+    """Map positions to ``(x - low) / (high - low)`` per dimension.
+
+    A dimension with zero range is divided by 1 instead.  ``traj`` may have
+    any leading shape as long as its last axis has ``d == len(low)`` entries
+    (``(T, d)`` for one trajectory, ``(K, T, d)`` for a batch).
+    """
+    lo, hi = _bounds(low, high)
+    arr = np.asarray(traj, dtype=np.float64)
+    if arr.ndim < 1 or arr.shape[-1] != lo.shape[0]:
+        raise ValueError(f"traj must end with a dimension of size {lo.shape[0]} to match low/high, got shape {arr.shape}")
+    span = hi - lo
+    span = np.where(span == 0, 1.0, span)
+    return (arr - lo) / span
+
+
+def align(gen: np.ndarray, length: int) -> np.ndarray:
+    """Truncate ``gen`` (T', d) to ``length`` points, or pad it with its last point."""
+    arr = _as_traj(gen, "gen")
+    if isinstance(length, bool) or int(length) != length or int(length) < 1:
+        raise ValueError(f"length must be a positive integer, got {length!r}")
+    return _batch_align(arr[None], int(length))[0]
+
+
+# ---------------------------------------------------------------------------
+# MSE metrics
+# ---------------------------------------------------------------------------
+
+
+def trajectory_mse(gt, gen) -> float:
+    """Mean over steps and dimensions of ``(gt - align(gen, len(gt))) ** 2``."""
+    g = _as_traj(gt, "gt")
+    x = _as_traj(gen, "gen", g.shape[1])
+    diff = g - _batch_align(x[None], g.shape[0])[0]
+    return float(np.mean(diff * diff))
+
+
+def min_mse_to_candidates(gt, cands) -> tuple[float, int]:
+    """MSE to the closest candidate and that candidate's index.
+
+    ``cands`` is a ``(K, T', d)`` array or a sequence of ``(T'_k, d)``
+    arrays.  Ties go to the lowest index.
+    """
+    g = _as_traj(gt, "gt")
+    batch = _aligned_stack(cands, g.shape[0], g.shape[1], "cands")
+    mses = _mse_to_batch(g, batch)
+    idx = int(np.argmin(mses))
+    return float(mses[idx]), idx
+
+
+def _mean_min_mse(gts, cand_sets, gts_name: str, cands_name: str) -> float:
+    g_list = _as_traj_list(gts, gts_name)
+    try:
+        n_sets = len(cand_sets)
+    except TypeError:
+        raise ValueError(f"{cands_name} must be a sequence with one candidate set per trajectory") from None
+    if n_sets != len(g_list):
+        raise ValueError(f"{cands_name} has {n_sets} candidate sets but {gts_name} has {len(g_list)} trajectories")
+    total = 0.0
+    for i, g in enumerate(g_list):
+        batch = _aligned_stack(cand_sets[i], g.shape[0], g.shape[1], f"{cands_name}[{i}]")
+        total += float(np.min(_mse_to_batch(g, batch)))
+    return total / len(g_list)
+
+
+def r_mse(gts: Sequence[np.ndarray], recons: Sequence[np.ndarray]) -> float:
+    """Reconstruction MSE.
+
+    For each ground truth ``gts[i]`` (T_i, d), the smallest MSE among its own
+    reconstructions ``recons[i]`` (K, T', d); the mean over ``i``.
+    """
+    return _mean_min_mse(gts, recons, "gts", "recons")
+
+
+def s_mse(gts: Sequence[np.ndarray], samples_per_gt: Sequence[np.ndarray]) -> float:
+    """Sampling MSE: same formula as :func:`r_mse`.
+
+    ``samples_per_gt[i]`` (K, T', d) are trajectories generated from prior
+    samples z ~ N(0, I), rolled out from the start of ``gts[i]``.
+    """
+    return _mean_min_mse(gts, samples_per_gt, "gts", "samples_per_gt")
+
+
+class MinMseAccumulator:
+    """Running minimum MSE for ``N`` ground-truth trajectories.
+
+    Candidates are fed in chunks with :meth:`update`; the result matches
+    :func:`r_mse` / :func:`s_mse` on the same candidates.
+
+    >>> acc = MinMseAccumulator(gts)                 # doctest: +SKIP
+    >>> acc.update(np.array([0, 0, 1]), gen_batch)   # doctest: +SKIP
+    >>> acc.mean()                                   # doctest: +SKIP
+    """
+
+    def __init__(self, gts: Sequence[np.ndarray]):
+        self._gts = _as_traj_list(gts, "gts")
+        self._dim = self._gts[0].shape[1]
+        n = len(self._gts)
+        self._best = np.full(n, np.inf)
+        self._best_index = np.full(n, -1, dtype=np.int64)
+        self._counts = np.zeros(n, dtype=np.int64)
+        # group ground truths by length so each group is one stacked array
+        lengths = np.array([g.shape[0] for g in self._gts])
+        self._length_of = lengths
+        self._stack: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for length in np.unique(lengths):
+            members = np.flatnonzero(lengths == length)
+            pos = np.full(n, -1, dtype=np.int64)
+            pos[members] = np.arange(len(members))
+            self._stack[int(length)] = (np.stack([self._gts[m] for m in members]), pos)
+
+    def __len__(self) -> int:
+        return len(self._gts)
+
+    def update(self, gt_index, generated) -> None:
+        """Feed ``generated[b]`` as a candidate for ground truth ``gt_index[b]``.
+
+        ``gt_index`` is a ``(B,)`` integer array; ``generated`` is a
+        ``(B, T', d)`` array or a sequence of ``B`` arrays ``(T'_b, d)``.
+        """
+        idx = np.asarray(gt_index)
+        if idx.ndim != 1:
+            raise ValueError(f"gt_index must have shape (B,), got shape {idx.shape}")
+        if idx.size and not np.issubdtype(idx.dtype, np.integer):
+            raise ValueError(f"gt_index must hold integers, got dtype {idx.dtype}")
+        idx = idx.astype(np.int64)
+        n = len(self._gts)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            raise ValueError(f"gt_index values must lie in [0, {n}), got range [{idx.min()}, {idx.max()}]")
+
+        if isinstance(generated, np.ndarray) and generated.dtype != object:
+            gen = np.asarray(generated, dtype=np.float64)
+            if gen.ndim != 3 or gen.shape[0] != idx.shape[0] or gen.shape[2] != self._dim or gen.shape[1] < 1:
+                raise ValueError(
+                    f"generated must have shape (B={idx.shape[0]}, T, d={self._dim}) with T >= 1, got shape {gen.shape}"
+                )
+            _check_finite(gen, "generated")
+            items = None
+        else:
+            if len(generated) != idx.shape[0]:
+                raise ValueError(f"generated has {len(generated)} trajectories but gt_index has {idx.shape[0]} entries")
+            if idx.shape[0] == 0:
+                return
+            items = _as_traj_list(generated, "generated", self._dim)
+            gen = None
+        if idx.shape[0] == 0:
+            return
+
+        # order in which candidates arrive, per ground truth (for best_index)
+        ordinal = np.empty(idx.shape[0], dtype=np.int64)
+        seen: dict[int, int] = {}
+        for b, i in enumerate(idx.tolist()):
+            c = seen.get(i, int(self._counts[i]))
+            ordinal[b] = c
+            seen[i] = c + 1
+
+        mses = np.empty(idx.shape[0], dtype=np.float64)
+        lengths = self._length_of[idx]
+        for length in np.unique(lengths):
+            length = int(length)
+            sel = np.flatnonzero(lengths == length)
+            stacked, pos = self._stack[length]
+            target = stacked[pos[idx[sel]]]
+            if gen is not None:
+                cand = _batch_align(gen[sel], length)
+            else:
+                cand = np.stack([_batch_align(items[b][None], length)[0] for b in sel])
+            step = max(1, _CHUNK_ELEMENTS // max(1, length * self._dim))
+            for s in range(0, len(sel), step):
+                diff = cand[s : s + step] - target[s : s + step]
+                mses[sel[s : s + step]] = np.mean(diff * diff, axis=(1, 2))
+
+        # sequential min per entry keeps "first candidate wins" on ties
+        for b in range(idx.shape[0]):
+            i = idx[b]
+            if mses[b] < self._best[i]:
+                self._best[i] = mses[b]
+                self._best_index[i] = ordinal[b]
+        np.add.at(self._counts, idx, 1)
+
+    def values(self) -> np.ndarray:
+        """Running min MSE per ground truth (``inf`` where none was fed yet)."""
+        return self._best.copy()
+
+    def best_indices(self) -> np.ndarray:
+        """For each ground truth, the position (in feed order) of its best candidate; -1 if none."""
+        return self._best_index.copy()
+
+    def counts(self) -> np.ndarray:
+        """Number of candidates fed per ground truth."""
+        return self._counts.copy()
+
+    def mean(self) -> float:
+        """Mean of :meth:`values`; ``ValueError`` if some ground truth has no candidate."""
+        missing = np.flatnonzero(self._counts == 0)
+        if missing.size:
+            raise ValueError(
+                f"{missing.size} of {len(self._gts)} ground truths have no candidate yet (first: {missing[:5].tolist()})"
+            )
+        return float(np.mean(self._best))
+
+
+# ---------------------------------------------------------------------------
+# modes
+# ---------------------------------------------------------------------------
+
+
+def nearest_mode(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], ref_modes) -> np.ndarray:
+    """Mode of the closest reference trajectory for each sample.
+
+    Closeness is ``trajectory_mse(ref, sample)`` (the sample is aligned to
+    the reference's length).  Ties go to the lowest reference index.
+    Returns an ``(S,)`` integer array.
+    """
+    ref_list = _as_traj_list(refs, "refs")
+    dim = ref_list[0].shape[1]
+    modes = np.asarray(ref_modes)
+    if modes.ndim != 1 or modes.shape[0] != len(ref_list):
+        raise ValueError(f"ref_modes must have shape ({len(ref_list)},), got shape {modes.shape}")
+    if not np.issubdtype(modes.dtype, np.integer):
+        raise ValueError(f"ref_modes must hold integers, got dtype {modes.dtype}")
+
+    sample_list = _as_traj_list(samples, "samples", dim)
+    n_s = len(sample_list)
+
+    best = np.full(n_s, np.inf)
+    best_ref = np.zeros(n_s, dtype=np.int64)
+    ref_lengths = np.array([r.shape[0] for r in ref_list])
+    for length in np.unique(ref_lengths):
+        length = int(length)
+        members = np.flatnonzero(ref_lengths == length)
+        r = np.stack([ref_list[m] for m in members])  # (J, L, d)
+        s = np.stack([_batch_align(x[None], length)[0] for x in sample_list])  # (S, L, d)
+        step = max(1, _CHUNK_ELEMENTS // max(1, len(members) * length * dim))
+        for a in range(0, n_s, step):
+            diff = s[a : a + step, None] - r[None]  # (c, J, L, d)
+            m = np.mean(diff * diff, axis=(2, 3))  # (c, J)
+            j = np.argmin(m, axis=1)
+            val = m[np.arange(m.shape[0]), j]
+            cand_ref = members[j]
+            cur = best[a : a + step]
+            cur_ref = best_ref[a : a + step]
+            better = (val < cur) | ((val == cur) & (cand_ref < cur_ref))
+            best[a : a + step] = np.where(better, val, cur)
+            best_ref[a : a + step] = np.where(better, cand_ref, cur_ref)
+    return modes[best_ref].astype(np.int64)
+
+
+def mode_coverage(sample_modes, num_modes: int) -> list[float]:
+    """Share of samples per mode (length ``num_modes``, sums to 1)."""
+    if isinstance(num_modes, bool) or int(num_modes) != num_modes or int(num_modes) < 1:
+        raise ValueError(f"num_modes must be a positive integer, got {num_modes!r}")
+    num_modes = int(num_modes)
+    m = np.asarray(sample_modes)
+    if m.ndim != 1 or m.shape[0] == 0:
+        raise ValueError(f"sample_modes must be a non-empty 1-D array, got shape {m.shape}")
+    if not np.issubdtype(m.dtype, np.integer):
+        raise ValueError(f"sample_modes must hold integers, got dtype {m.dtype}")
+    if m.min() < 0 or m.max() >= num_modes:
+        raise ValueError(f"sample_modes values must lie in [0, {num_modes}), got range [{m.min()}, {m.max()}]")
+    counts = np.bincount(m, minlength=num_modes)
+    return [float(c) / m.shape[0] for c in counts]
+
+
+# ---------------------------------------------------------------------------
+# latent separation
+# ---------------------------------------------------------------------------
+
+
+def silhouette(points, labels) -> float:
+    """Mean silhouette coefficient with euclidean distances (exact, O(n^2)).
+
+    For point ``i`` with mean intra-cluster distance ``a`` (over the other
+    members of its cluster) and smallest mean distance ``b`` to another
+    cluster, ``s_i = (b - a) / max(a, b)``; points in singleton clusters get
+    0.  Distances are computed in row chunks so ``n`` in the thousands fits
+    in a few tens of MiB.  Fewer than two distinct labels -> ``ValueError``.
+    """
+    x = np.asarray(points, dtype=np.float64)
+    if x.ndim != 2 or x.shape[0] < 1 or x.shape[1] < 1:
+        raise ValueError(f"points must have shape (n, k) with n, k >= 1, got shape {x.shape}")
+    _check_finite(x, "points")
+    lab = np.asarray(labels)
+    if lab.ndim != 1 or lab.shape[0] != x.shape[0]:
+        raise ValueError(f"labels must have shape ({x.shape[0]},), got shape {lab.shape}")
+    uniq, inv = np.unique(lab, return_inverse=True)
+    inv = inv.reshape(-1)
+    n_clusters = uniq.shape[0]
+    if n_clusters < 2:
+        raise ValueError(f"silhouette needs at least 2 distinct labels, got {n_clusters}")
+
+    n, k = x.shape
+    sizes = np.bincount(inv, minlength=n_clusters).astype(np.float64)
+    onehot = np.zeros((n, n_clusters), dtype=np.float64)
+    onehot[np.arange(n), inv] = 1.0
+
+    scores = np.empty(n, dtype=np.float64)
+    step = max(1, _CHUNK_ELEMENTS // max(1, n * k))
+    for s in range(0, n, step):
+        block = x[s : s + step]
+        diff = block[:, None, :] - x[None, :, :]  # (c, n, k)
+        dist = np.sqrt(np.sum(diff * diff, axis=2))  # (c, n)
+        sums = dist @ onehot  # (c, C): total distance to each cluster
+        own = inv[s : s + step]
+        rows = np.arange(block.shape[0])
+        own_size = sizes[own]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a = np.where(own_size > 1, sums[rows, own] / np.maximum(own_size - 1, 1), 0.0)
+            mean_other = sums / sizes[None, :]
+        mean_other[rows, own] = np.inf
+        b = np.min(mean_other, axis=1)
+        denom = np.maximum(a, b)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            sc = np.where(denom > 0, (b - a) / np.where(denom > 0, denom, 1.0), 0.0)
+        sc[own_size <= 1] = 0.0
+        scores[s : s + step] = sc
+    return float(np.mean(scores))

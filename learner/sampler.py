@@ -1,0 +1,126 @@
+"""Expert sampling: windows, window pairs, expert (s, a) batches and whole-trajectory batches.
+
+All expert steps are kept in two flat arrays (``states``, ``actions``) with per-trajectory
+offsets. A *window* is ``window`` consecutive (s, a) steps of one trajectory; windows are
+numbered globally (``0 .. num_windows-1``), so an actor can name the window its episode's z
+came from with one integer and the learner can rebuild it exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.demos import ExpertSet
+
+
+@dataclass(frozen=True)
+class ExpertArrays:
+    """The flat, read-only view of an expert set that actors and learner share."""
+
+    states: np.ndarray          # (M, obs_dim) float32
+    actions: np.ndarray         # (M, act_dim) float32
+    step_offsets: np.ndarray    # (N+1,) int64: trajectory i owns rows [o[i], o[i+1])
+    window_offsets: np.ndarray  # (N+1,) int64: trajectory i owns windows [w[i], w[i+1])
+    window: int
+
+    @property
+    def num_trajectories(self) -> int:
+        return len(self.step_offsets) - 1
+
+    @property
+    def num_windows(self) -> int:
+        return int(self.window_offsets[-1])
+
+    @property
+    def window_dim(self) -> int:
+        return self.window * (self.states.shape[1] + self.actions.shape[1])
+
+    def window_trajectory(self, idx: np.ndarray) -> np.ndarray:
+        return np.searchsorted(self.window_offsets, idx, side="right") - 1
+
+    def window_rows(self, idx: np.ndarray) -> np.ndarray:
+        """First flat step row of each window."""
+        traj = self.window_trajectory(idx)
+        return self.step_offsets[traj] + (idx - self.window_offsets[traj])
+
+    def window_features(self, idx: np.ndarray) -> np.ndarray:
+        """(n, window*(obs_dim+act_dim)) float32, steps in time order, each step [s, a]."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.num_windows):
+            raise IndexError(f"window index out of range [0, {self.num_windows})")
+        rows = self.window_rows(idx)[:, None] + np.arange(self.window)[None, :]
+        feats = np.concatenate([self.states[rows], self.actions[rows]], axis=-1)
+        return feats.reshape(len(idx), -1)
+
+
+def build_expert_arrays(demos: ExpertSet, *, window: int, history: int) -> ExpertArrays:
+    lengths = []
+    states, actions = [], []
+    acts = demos.action_arrays()
+    for i in range(demos.num_trajectories):
+        s = demos.states(i, history)
+        a = acts[i]
+        if len(s) < window:
+            raise ValueError(f"{demos.source}: trajectory {i} has {len(s)} steps, fewer than the "
+                             f"encoder window ({window})")
+        states.append(s)
+        actions.append(a)
+        lengths.append(len(s))
+    lengths = np.asarray(lengths, dtype=np.int64)
+    step_offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    window_offsets = np.concatenate([[0], np.cumsum(lengths - window + 1)]).astype(np.int64)
+    return ExpertArrays(
+        states=np.ascontiguousarray(np.concatenate(states), dtype=np.float32),
+        actions=np.ascontiguousarray(np.concatenate(actions), dtype=np.float32),
+        step_offsets=step_offsets, window_offsets=window_offsets, window=window)
+
+
+class ExpertSampler:
+    """Random draws from :class:`ExpertArrays` with a generator of its own."""
+
+    def __init__(self, arrays: ExpertArrays, rng: np.random.Generator) -> None:
+        self.x = arrays
+        self.rng = rng
+        self._lengths = np.diff(arrays.step_offsets)
+        self._nwin = np.diff(arrays.window_offsets)
+
+    def windows(self, n: int) -> np.ndarray:
+        """n window indices, uniform over all windows."""
+        return self.rng.integers(0, self.x.num_windows, size=n)
+
+    def _window_in(self, traj: np.ndarray) -> np.ndarray:
+        return self.x.window_offsets[traj] + (self.rng.random(len(traj)) * self._nwin[traj]).astype(np.int64)
+
+    def pairs(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """n window pairs: the first half from the same trajectory (Y=0), the rest from two
+        different trajectories (Y=1). Returns (idx1, idx2, Y)."""
+        n_same = n // 2
+        n_diff = n - n_same
+        N = self.x.num_trajectories
+        if N < 2:
+            raise ValueError("contrastive pairs need at least 2 expert trajectories")
+        t_same = self.rng.integers(0, N, size=n_same)
+        t1 = self.rng.integers(0, N, size=n_diff)
+        t2 = (t1 + self.rng.integers(1, N, size=n_diff)) % N  # never equal to t1
+        idx1 = np.concatenate([self._window_in(t_same), self._window_in(t1)])
+        idx2 = np.concatenate([self._window_in(t_same), self._window_in(t2)])
+        y = np.concatenate([np.zeros(n_same), np.ones(n_diff)]).astype(np.float32)
+        return idx1, idx2, y
+
+    def expert_steps(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """n expert (s, a) rows and, for each, a window of the SAME trajectory for its z.
+        Returns (states, actions, window indices)."""
+        rows = self.rng.integers(0, len(self.x.states), size=n)
+        traj = np.searchsorted(self.x.step_offsets, rows, side="right") - 1
+        return self.x.states[rows], self.x.actions[rows], self._window_in(traj)
+
+    def trajectory_steps(self, n_windows: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """n windows and, for each, ``steps`` rows drawn uniformly (with replacement) from the
+        whole trajectory it was cut from: an unbiased estimate of the trajectory-mean NLL.
+        Returns (window indices (n,), rows (n, steps))."""
+        idx = self.windows(n_windows)
+        traj = self.x.window_trajectory(idx)
+        offs = (self.rng.random((n_windows, steps)) * self._lengths[traj][:, None]).astype(np.int64)
+        return idx, self.x.step_offsets[traj][:, None] + offs

@@ -1,0 +1,271 @@
+"""The learner: one update step of GAIL (VAIL discriminator) + PPO jointly with the cVAE encoder
+and the contrastive loss.
+
+:meth:`Learner.update` reads top to bottom as the algorithm:
+  1. stack the rollouts, recompute each step's z from its (window, epsilon);
+  2. relabel rewards with the current discriminator, r = -log(1 - D + 1e-8), and compute GAE;
+  3. update the discriminator (expert label 1, policy label 0; VAIL beta dual step);
+  4. jointly update policy and encoder with PPO-clip - lambda_H * entropy
+     + lambda_1 * (NLL + beta_kl * KL) + lambda_2 * contrastive; the value net on its own.
+It returns a flat dict of namespaced float metrics.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from common.config import TrainConfig
+from common.envs import KinematicSpec
+from common.networks import Dims, Nets
+from common.trajectory import Rollout
+from learner import losses
+from learner.sampler import ExpertArrays, ExpertSampler
+
+
+def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> Nets:
+    dims = Dims(obs_dim=spec.obs_dim, act_dim=spec.act_dim, latent_dim=cfg.latent_dim,
+                window=cfg.window, hidden=cfg.hidden)
+    return Nets(dims, obs_mean=expert.states.mean(0), obs_std=expert.states.std(0),
+                act_mean=expert.actions.mean(0), act_std=expert.actions.std(0),
+                log_std_init=cfg.log_std_init, log_std_min=cfg.log_std_min,
+                disc_kind=cfg.discriminator, vail_dim=cfg.vail_dim)
+
+
+def _clip_step(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], loss: torch.Tensor,
+               max_norm: float) -> float:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = torch.nn.utils.clip_grad_norm_(params, max_norm if max_norm > 0 else float("inf"))
+    opt.step()
+    return float(norm)
+
+
+class Learner:
+    """Holds the networks, optimizers, VAIL beta and the learner's random state."""
+
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> None:
+        self.cfg, self.spec, self.expert = cfg, spec, expert
+        torch.manual_seed(cfg.seed)
+        self.nets = build_nets(cfg, spec, expert)
+        n = self.nets
+        self.pe_params = list(n.policy.parameters()) + list(n.encoder.parameters())
+        self.pe_params = list({id(p): p for p in self.pe_params}.values())
+        self.opt_pe = torch.optim.Adam(self.pe_params, lr=cfg.lr, foreach=True)
+        self.v_params = list(n.value.parameters())
+        self.opt_v = torch.optim.Adam(self.v_params, lr=cfg.value_lr, foreach=True)
+        self.opt_d = torch.optim.Adam(n.disc.parameters(), lr=cfg.disc_lr, foreach=True)
+        self.beta = float(cfg.vail_beta_init)
+        self.rng = np.random.default_rng([cfg.seed, 7])
+        self.sampler = ExpertSampler(expert, self.rng)
+        self.gen = torch.Generator().manual_seed(cfg.seed + 11)
+        self.version = 0            # policy version = number of updates applied
+        self._S = torch.from_numpy(expert.states)
+        self._A = torch.from_numpy(expert.actions)
+
+    # -- helpers ---------------------------------------------------------------------------
+    def _windows(self, idx: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(self.expert.window_features(idx))
+
+    def _latent(self, windows: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        mu, logvar = self.nets.encoder(windows)
+        return mu + (0.5 * logvar).exp() * eps
+
+    def actor_weights(self) -> dict[str, np.ndarray]:
+        return self.nets.actor_weights()
+
+    def representation_loss(self) -> tuple[torch.Tensor, dict[str, float]]:
+        """lambda_1 * (NLL + beta_kl * KL) + lambda_2 * contrastive on fresh expert draws.
+
+        NLL: z ~ q(z | window) reparameterized, log pi(a_t | s_t, z) over steps of the WHOLE
+        trajectory the window was cut from. Contrastive: window pairs, Y = 1 for different
+        trajectories. Terms whose weight is 0 are skipped.
+        """
+        cfg, nets = self.cfg, self.nets
+        loss = torch.zeros(())
+        stats: dict[str, float] = {}
+        if cfg.vae_coef > 0:
+            vidx, rows = self.sampler.trajectory_steps(cfg.vae_windows, cfg.vae_steps)
+            vmu, vlogvar = nets.encoder(self._windows(vidx))
+            vz = vmu + (0.5 * vlogvar).exp() * torch.randn(vmu.shape, generator=self.gen)
+            rows_t = torch.from_numpy(rows)
+            vz_rep = vz[:, None, :].expand(-1, rows.shape[1], -1)
+            logp_e = nets.policy.log_prob(self._S[rows_t], vz_rep, self._A[rows_t])
+            vae, vst = losses.cvae_loss(logp_e, vmu, vlogvar, cfg.kl_coef)
+            loss = loss + cfg.vae_coef * vae
+            stats["loss/cvae_nll"] = float(vst["nll"])
+            stats["loss/cvae_kl"] = float(vst["kl"])
+        if cfg.sia_coef > 0:
+            i1, i2, y = self.sampler.pairs(cfg.sia_pairs)
+            mu_pair, _ = nets.encoder(self._windows(np.concatenate([i1, i2])))
+            m1, m2 = mu_pair.split(len(i1))
+            sia = losses.contrastive_loss(m1, m2, torch.from_numpy(y), cfg.sia_margin)
+            loss = loss + cfg.sia_coef * sia
+            stats["loss/contrastive"] = float(sia.detach())
+        return loss, stats
+
+    def representation_step(self) -> dict[str, float]:
+        """One optimizer step on the cVAE + contrastive terms alone (no rollouts needed)."""
+        loss, stats = self.representation_loss()
+        _clip_step(self.opt_pe, self.pe_params, loss, self.cfg.max_grad_norm)
+        return stats
+
+    # -- the update ------------------------------------------------------------------------
+    def update(self, rollouts: Sequence[Rollout]) -> dict[str, float]:
+        cfg, nets = self.cfg, self.nets
+        t0 = time.perf_counter()
+        rollouts = sorted(rollouts, key=lambda r: r.actor)
+
+        # 1. stack (T, B) and flatten; recompute z from (window, epsilon) -------------------
+        cat = lambda name: np.concatenate([getattr(r, name) for r in rollouts], axis=1)  # noqa: E731
+        obs_np, act_np = cat("obs"), cat("actions")
+        T, B = obs_np.shape[:2]
+        N = T * B
+        obs = torch.from_numpy(obs_np.reshape(N, -1))
+        actions = torch.from_numpy(act_np.reshape(N, -1))
+        eff_actions = torch.from_numpy(
+            self.spec.effective_action(act_np.reshape(N, -1)).astype(np.float32))
+        logp_old = torch.from_numpy(cat("logp").reshape(N))
+        dones = torch.from_numpy(cat("dones"))
+        win_idx = cat("window_idx").reshape(N)
+        win_feat = self._windows(win_idx)
+        eps = torch.from_numpy(cat("eps").reshape(N, -1))
+        last_obs = torch.from_numpy(np.concatenate([r.last_obs for r in rollouts], axis=0))
+
+        # 2. rewards from the current discriminator, values, GAE -------------------------------
+        with torch.no_grad():
+            z = self._latent(win_feat, eps)
+            logits, _ = nets.disc.logits_expert_is_high(obs, eff_actions, z, sample=False)
+            rewards = losses.reward_from_logits(logits).view(T, B)
+            values = nets.value(obs, z).view(T, B)
+            last_values = nets.value(last_obs, z.view(T, B, -1)[-1])
+            adv, returns = losses.gae(rewards, values, dones, last_values, cfg.gamma, cfg.gae_lambda)
+            adv, returns = adv.reshape(N), returns.reshape(N)
+
+        # 3. discriminator: expert (s, a | z = mean code of a window of the same trajectory) -----
+        d_stats: dict[str, list[float]] = {"disc/loss": [], "disc/acc_expert": [], "disc/acc_policy": [],
+                                           "disc/vail_kl": []}
+        for _ in range(cfg.disc_epochs):
+            perm = torch.randperm(N, generator=self.gen)
+            for start in range(0, N, cfg.disc_minibatch):
+                mb = perm[start:start + cfg.disc_minibatch]
+                es, ea, ewin = self.sampler.expert_steps(len(mb))
+                with torch.no_grad():
+                    ez, _ = nets.encoder(self._windows(ewin))
+                le, kl_e = nets.disc.logits_expert_is_high(torch.from_numpy(es), torch.from_numpy(ea), ez,
+                                                           sample=True, generator=self.gen)
+                lp, kl_p = nets.disc.logits_expert_is_high(obs[mb], eff_actions[mb], z[mb],
+                                                           sample=True, generator=self.gen)
+                bce, st = losses.discriminator_bce(le, lp)
+                if nets.disc.kind == "vail":
+                    kl_mean = 0.5 * (kl_e.mean() + kl_p.mean())
+                    d_loss = losses.vail_loss(bce, kl_mean, self.beta, cfg.vail_ic)
+                else:
+                    kl_mean = torch.zeros(())
+                    d_loss = bce
+                _clip_step(self.opt_d, list(nets.disc.parameters()), d_loss, cfg.max_grad_norm)
+                if nets.disc.kind == "vail":
+                    self.beta = losses.vail_beta_update(self.beta, float(kl_mean.detach()), cfg.vail_ic,
+                                                        cfg.vail_beta_lr)
+                d_stats["disc/loss"].append(float(bce.detach()))
+                d_stats["disc/acc_expert"].append(float(st["acc_expert"]))
+                d_stats["disc/acc_policy"].append(float(st["acc_policy"]))
+                d_stats["disc/vail_kl"].append(float(kl_mean.detach()))
+
+        # 4. PPO + cVAE + contrastive on policy and encoder; value on its own ------------------
+        p_stats: dict[str, list[float]] = {k: [] for k in (
+            "loss/ppo", "loss/entropy", "loss/value", "loss/cvae_nll", "loss/cvae_kl", "loss/contrastive",
+            "loss/total", "ppo/clip_fraction", "ppo/approx_kl", "ppo/grad_norm")}
+        max_norm = cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(N, generator=self.gen)
+            for start in range(0, N, cfg.minibatch):
+                mb = perm[start:start + cfg.minibatch]
+                z_mb = self._latent(win_feat[mb], eps[mb])           # gradients reach the encoder
+                dist = nets.policy.distribution(obs[mb], z_mb)
+                logp_new = dist.log_prob(nets.policy.act_norm(actions[mb])).sum(-1)
+                a_mb = adv[mb]
+                if cfg.normalize_advantages and len(mb) > 1:
+                    a_mb = (a_mb - a_mb.mean()) / (a_mb.std() + 1e-8)
+                pg_loss, pst = losses.ppo_clip_loss(logp_new, logp_old[mb], a_mb, cfg.clip)
+                entropy = dist.entropy().sum(-1).mean()
+                loss = pg_loss - cfg.ent_coef * entropy
+
+                rep_loss, rst = self.representation_loss()
+                loss = loss + rep_loss
+                for k, v in rst.items():
+                    p_stats[k].append(v)
+
+                # the value net shares no parameters with policy/encoder (z is detached for it),
+                # so one backward pass serves both optimizers
+                v_loss = losses.value_loss(nets.value(obs[mb], z_mb.detach()), returns[mb])
+                self.opt_pe.zero_grad(set_to_none=True)
+                self.opt_v.zero_grad(set_to_none=True)
+                (loss + v_loss).backward()
+                gnorm = float(torch.nn.utils.clip_grad_norm_(self.pe_params, max_norm))
+                torch.nn.utils.clip_grad_norm_(self.v_params, max_norm)
+                self.opt_pe.step()
+                self.opt_v.step()
+
+                p_stats["loss/ppo"].append(float(pg_loss.detach()))
+                p_stats["loss/entropy"].append(float(entropy.detach()))
+                p_stats["loss/value"].append(float(v_loss.detach()))
+                p_stats["loss/total"].append(float(loss.detach()))
+                p_stats["ppo/clip_fraction"].append(float(pst["clip_fraction"]))
+                p_stats["ppo/approx_kl"].append(float(pst["approx_kl"]))
+                p_stats["ppo/grad_norm"].append(gnorm)
+
+        self.version += 1
+        ep_lens = np.concatenate([r.episode_lengths for r in rollouts])
+        metrics = {k: float(np.mean(v)) for k, v in {**d_stats, **p_stats}.items() if v}
+        metrics.update({
+            "disc/vail_beta": self.beta,
+            "reward/mean": float(rewards.mean()),
+            "value/mean": float(values.mean()),
+            "policy/log_std": float(nets.policy.clamped_log_std().mean().detach()),
+            "policy/version": float(self.version),
+            "rollout/steps": float(N),
+            "rollout/episodes": float(len(ep_lens)),
+            "time/update_s": time.perf_counter() - t0,
+        })
+        if len(ep_lens):
+            metrics["rollout/episode_length"] = float(ep_lens.mean())
+        return metrics
+
+    # -- state for checkpoints ----------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "nets": self.nets.state_dict(),
+            "opt_pe": self.opt_pe.state_dict(),
+            "opt_v": self.opt_v.state_dict(),
+            "opt_d": self.opt_d.state_dict(),
+            "beta": self.beta,
+            "version": self.version,
+            "numpy_rng": _rng_state_to_str(self.rng),
+            "torch_gen": self.gen.get_state(),
+            "torch_global": torch.get_rng_state(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.nets.load_state_dict(state["nets"])
+        self.opt_pe.load_state_dict(state["opt_pe"])
+        self.opt_v.load_state_dict(state["opt_v"])
+        self.opt_d.load_state_dict(state["opt_d"])
+        self.beta = float(state["beta"])
+        self.version = int(state["version"])
+        self.rng.bit_generator.state = _rng_state_from_str(state["numpy_rng"])
+        self.gen.set_state(state["torch_gen"])
+        torch.set_rng_state(state["torch_global"])
+
+
+def _rng_state_to_str(rng: np.random.Generator) -> str:
+    import json
+    return json.dumps(rng.bit_generator.state)
+
+
+def _rng_state_from_str(s: str) -> dict:
+    import json
+    return json.loads(s)

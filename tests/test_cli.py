@@ -1,0 +1,104 @@
+"""End-to-end through the command line, inline runtime, tiny settings."""
+import json
+
+import numpy as np
+import pytest
+
+from learner.cli import main
+
+TINY = ["--set", "demos_per_mode=8", "--set", "actors=2", "--set", "horizon=16", "--set", "minibatch=16",
+        "--set", "disc_minibatch=16", "--set", "eval_trajectories=6", "--set", "eval_samples=4",
+        "--set", "checkpoint_every=2", "--set", "log_every=1"]
+
+
+def _train(tmp_path, *extra, name="run"):
+    out = tmp_path / name
+    rc = main(["train", "--out", str(out), "--iterations", "3", *TINY, *extra])
+    return rc, out
+
+
+def test_train_eval_generate(tmp_path, capsys):
+    rc, out = _train(tmp_path, "--env", "traffic")
+    assert rc == 0
+    for f in ("config.toml", "expert.json", "metrics.jsonl"):
+        assert (out / f).is_file(), f
+    lines = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [m["iteration"] for m in lines] == [1, 2, 3]
+    assert all("loss/ppo" in m and "disc/acc_expert" in m for m in lines)
+    assert len(list((out / "checkpoints").glob("ckpt_*.pt"))) == 2   # iterations 2 and 3 (final)
+    capsys.readouterr()
+
+    assert main(["eval", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for k in ("r_mse", "s_mse", "mode_coverage", "silhouette"):
+        assert k in res
+    assert res["r_mse"] >= 0 and res["s_mse"] >= 0
+    assert set(res["mode_coverage"]) == {"forward", "left", "right"}
+    assert abs(sum(res["mode_coverage"].values()) - 1) < 1e-9
+    for f in ("fig5_reconstruction.png", "fig6_latent.png", "fig7_interpolation.png", "eval.json"):
+        assert (out / f).is_file(), f
+
+    assert main(["generate", str(out), "--z", "0.3,-1.2;0,0", "--steps", "12"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    data = np.load(info["npz"])
+    assert data["positions"].shape == (2, 13, 2)
+    assert (out / "generated.png").is_file()
+
+
+def test_resume_continues_iteration_count(tmp_path, capsys):
+    rc, out = _train(tmp_path)
+    assert rc == 0
+    assert main(["train", "--resume", str(out), "--iterations", "5"]) == 0
+    its = [json.loads(x)["iteration"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert its == [1, 2, 3, 4, 5]
+    # a second plain train into the same directory is refused rather than overwriting it
+    rc, _ = _train(tmp_path)
+    assert rc == 2
+    assert "--resume" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--set", "no_such_key=1"], "no_such_key"),
+    (["--set", "clip=0"], "clip"),
+    (["--set", "discriminator=foo"], "discriminator"),
+    (["--runtime", "ray"], "not available yet"),
+    (["--env", "nowhere.npz"], "nowhere.npz"),
+    (["--env", "maze"], "maze"),
+])
+def test_user_errors_exit_2_with_message(tmp_path, capsys, args, needle):
+    rc, out = _train(tmp_path, *args)
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert needle in err and "Traceback" not in err
+    assert not (out / "checkpoints").exists()
+
+
+def test_broken_demo_file_is_named(tmp_path, capsys):
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, positions=np.zeros((10, 2)), lengths=np.array([4, 4]))   # lengths sum to 8, not 10
+    rc, _ = _train(tmp_path, "--env", str(bad))
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "bad.npz" in err and "lengths" in err
+
+
+def test_custom_demos_train_and_eval_without_labels(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    trajs = [np.cumsum(rng.normal(0, 0.1, size=(int(rng.integers(12, 20)), 3)), axis=0) for _ in range(12)]
+    path = tmp_path / "mine.npz"
+    np.savez(path, positions=np.concatenate(trajs), lengths=np.array([len(t) for t in trajs]))
+    rc, out = _train(tmp_path, "--env", str(path))
+    assert rc == 0
+    capsys.readouterr()
+    assert main(["eval", str(out), "--no-figures"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["mode_coverage"] is None and res["silhouette"] is None
+    assert np.isfinite(res["r_mse"]) and np.isfinite(res["s_mse"])
+
+
+def test_demos_command_writes_loadable_file(tmp_path, capsys):
+    from common.demos import load_demos
+    out = tmp_path / "d.npz"
+    assert main(["demos", "--env", "circle", "--out", str(out), "--per-mode", "3"]) == 0
+    es = load_demos(out, min_length=5)
+    assert es.num_trajectories == 9 and list(np.bincount(es.modes)) == [3, 3, 3]

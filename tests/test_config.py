@@ -1,0 +1,304 @@
+"""common/config.py: paper defaults, TOML loading, overrides, validation, round trip."""
+
+import dataclasses
+import re
+import tomllib
+
+import pytest
+
+from common.config import ConfigError, TrainConfig, describe_keys
+
+
+def names_key(exc_info, key):
+    """The error message names ``key`` as a whole word (``lr`` must not match ``value_lr``)."""
+    msg = str(exc_info.value)
+    assert re.search(rf"(?<![A-Za-z0-9_]){re.escape(key)}(?![A-Za-z0-9_])", msg), msg
+    return msg
+
+
+def write(tmp_path, text, name="cfg.toml"):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+# ---------------------------------------------------------------------------- defaults
+
+PAPER = {
+    "lr": 1e-4, "epochs": 4, "minibatch": 64, "clip": 0.2, "gamma": 0.99, "gae_lambda": 0.95,
+    "horizon": 128, "actors": 8, "latent_dim": 2, "kl_coef": 0.005, "ent_coef": 0.001,
+    "vae_coef": 1.0, "sia_coef": 0.5, "iterations": 3000, "hidden": 128,
+}
+
+
+@pytest.mark.parametrize("key", sorted(PAPER))
+def test_defaults_are_the_papers(key):
+    cfg = TrainConfig()
+    assert getattr(cfg, key) == PAPER[key]
+    assert type(getattr(cfg, key)) is type(PAPER[key])
+
+
+def test_load_without_anything_is_the_defaults():
+    assert TrainConfig.load() == TrainConfig()
+    assert TrainConfig.load(None, []) == TrainConfig()
+
+
+def test_batch_size_and_describe_keys():
+    cfg = TrainConfig.load(overrides=["actors=3", "envs_per_actor=5", "horizon=7"])
+    assert cfg.batch_size == 105
+    text = describe_keys()
+    for f in dataclasses.fields(TrainConfig):
+        assert f"  {f.name} = " in text
+
+
+# ---------------------------------------------------------------------------- TOML loading
+
+
+def test_toml_flat_keys(tmp_path):
+    p = write(tmp_path, 'lr = 3e-4\nepochs = 7\ndiscriminator = "gail"\nnormalize_advantages = false\n')
+    cfg = TrainConfig.load(p)
+    assert cfg.lr == 3e-4 and cfg.epochs == 7
+    assert cfg.discriminator == "gail" and cfg.normalize_advantages is False
+    assert cfg.clip == 0.2  # untouched keys keep their default
+
+
+def test_toml_keys_grouped_under_tables(tmp_path):
+    p = write(tmp_path, 'seed = 5\n\n[ppo]\nclip = 0.1\nepochs = 2\n\n[disc]\ndiscriminator = "gail"\n'
+                        '\n[nets.sizes]\nhidden = 64\n')
+    cfg = TrainConfig.load(str(p))  # str paths work too
+    assert (cfg.seed, cfg.clip, cfg.epochs, cfg.discriminator, cfg.hidden) == (5, 0.1, 2, "gail", 64)
+
+
+def test_toml_int_for_float_key_becomes_float(tmp_path):
+    cfg = TrainConfig.load(write(tmp_path, "vae_coef = 2\nclip = 1\n"))
+    assert cfg.vae_coef == 2.0 and type(cfg.vae_coef) is float
+    assert type(cfg.clip) is float
+
+
+def test_toml_integral_float_for_int_key_is_accepted(tmp_path):
+    cfg = TrainConfig.load(write(tmp_path, "iterations = 20.0\n"))
+    assert cfg.iterations == 20 and type(cfg.iterations) is int
+
+
+def test_from_mapping_flattens_tables():
+    cfg = TrainConfig.from_mapping({"ppo": {"clip": 0.3}, "seed": 2})
+    assert cfg.clip == 0.3 and cfg.seed == 2
+
+
+# ---------------------------------------------------------------------------- overrides
+
+
+def test_set_overrides_beat_the_file(tmp_path):
+    p = write(tmp_path, "lr = 0.001\nepochs = 2\n[ppo]\nclip = 0.1\n")
+    cfg = TrainConfig.load(p, ["lr=0.002", "clip = 0.3", "epochs=9"])
+    assert (cfg.lr, cfg.clip, cfg.epochs) == (0.002, 0.3, 9)
+
+
+def test_later_set_beats_earlier_set():
+    assert TrainConfig.load(overrides=["seed=1", "seed=2"]).seed == 2
+
+
+def test_cli_flags_between_file_and_set(tmp_path):
+    p = write(tmp_path, "seed = 1\niterations = 10\nhorizon = 64\n")
+    # None means "flag not given": the file's value stays
+    cfg = TrainConfig.load(p, ["horizon=32"], seed=7, iterations=None, horizon=16)
+    assert cfg.seed == 7          # cli beats file
+    assert cfg.iterations == 10   # None cli ignored
+    assert cfg.horizon == 32      # --set beats cli
+
+
+def test_set_string_values_quoted_and_bare():
+    assert TrainConfig.load(overrides=["env=traffic"]).env == "traffic"
+    assert TrainConfig.load(overrides=["env='traffic'"]).env == "traffic"
+    assert TrainConfig.load(overrides=['env="demos/x.npz"']).env == "demos/x.npz"
+    assert TrainConfig.load(overrides=["runtime=ray"]).runtime == "ray"
+
+
+@pytest.mark.parametrize("raw,expected", [("false", False), ("true", True), ("False", False),
+                                          ("TRUE", True)])
+def test_set_bool_parsing(raw, expected):
+    cfg = TrainConfig.load(overrides=[f"normalize_advantages={raw}", f"eval_deterministic={raw}"])
+    assert cfg.normalize_advantages is expected
+    assert cfg.eval_deterministic is expected
+
+
+@pytest.mark.parametrize("raw", ["yes", "1", "0", "'true'"])
+def test_set_bool_rejects_non_bools(raw):
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(overrides=[f"normalize_advantages={raw}"])
+    names_key(e, "normalize_advantages")
+
+
+@pytest.mark.parametrize("item", ["lr", "=3", "  =3"])
+def test_set_without_key_value_form(item):
+    with pytest.raises(ConfigError, match="key=value"):
+        TrainConfig.load(overrides=[item])
+
+
+# ---------------------------------------------------------------------------- unknown / bad
+
+
+def test_unknown_key_in_set_is_named():
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(overrides=["learning_rate=0.1"])
+    names_key(e, "learning_rate")
+
+
+def test_unknown_key_in_file_table_is_named(tmp_path):
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(write(tmp_path, "[ppo]\nclip = 0.1\nclipp = 0.2\n"))
+    names_key(e, "clipp")
+
+
+@pytest.mark.parametrize("item,key", [
+    ("lr=-0.001", "lr"),
+    ("lr=0", "lr"),                      # lr range is open at 0
+    ("clip=0", "clip"),
+    ("clip=1.5", "clip"),
+    ("gamma=1.01", "gamma"),
+    ("discriminator=foo", "discriminator"),
+    ("runtime=mpi", "runtime"),
+    ("iterations=1.5", "iterations"),
+    ("iterations=0", "iterations"),
+    ("horizon=abc", "horizon"),
+    ("actors=true", "actors"),           # a bool is not an int
+    ("lr=fast", "lr"),
+    ("lr=inf", "lr"),
+    ("lr=nan", "lr"),
+    ("latent_dim=65", "latent_dim"),
+    ("sia_margin=0", "sia_margin"),
+    ("minibatch=2000", "minibatch"),     # default batch is 8 * 1 * 128 = 1024
+    ("env=''", "env"),
+    ("env=5", "env"),                    # a number is not a string
+])
+def test_bad_set_values_raise_naming_the_key(item, key):
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(overrides=[item])
+    names_key(e, key)
+
+
+@pytest.mark.parametrize("text,key", [
+    ('horizon = "128"\n', "horizon"),    # a string for an int
+    ("lr = -1e-4\n", "lr"),
+    ("[ppo]\nclip = 0.0\n", "clip"),
+    ('discriminator = "foo"\n', "discriminator"),
+    ("iterations = 1.5\n", "iterations"),
+    ('lr = "0.001"\n', "lr"),            # a string for a float
+    ("normalize_advantages = 1\n", "normalize_advantages"),
+    ("discriminator = 1\n", "discriminator"),
+])
+def test_bad_file_values_raise_naming_the_key(tmp_path, text, key):
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(write(tmp_path, text))
+    names_key(e, key)
+
+
+def test_minibatch_vs_batch_boundary():
+    # batch = actors * envs_per_actor * horizon = 2 * 3 * 4 = 24
+    base = ["actors=2", "envs_per_actor=3", "horizon=4"]
+    assert TrainConfig.load(overrides=base + ["minibatch=24"]).minibatch == 24
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(overrides=base + ["minibatch=25"])
+    names_key(e, "minibatch")
+
+
+def test_log_std_init_below_min_raises():
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(overrides=["log_std_min=-1", "log_std_init=-2"])
+    names_key(e, "log_std_init")
+
+
+def test_boundaries_that_are_allowed():
+    cfg = TrainConfig.load(overrides=["gamma=1", "gae_lambda=0", "clip=1", "ent_coef=0", "sia_coef=0"])
+    assert (cfg.gamma, cfg.gae_lambda, cfg.clip, cfg.ent_coef, cfg.sia_coef) == (1.0, 0.0, 1.0, 0.0, 0.0)
+
+
+def test_direct_construction_validates_ranges():
+    with pytest.raises(ConfigError) as e:
+        TrainConfig(clip=0.0)
+    names_key(e, "clip")
+    with pytest.raises(ConfigError) as e:
+        TrainConfig().replace(discriminator="foo")
+    names_key(e, "discriminator")
+
+
+# ---------------------------------------------------------------------------- file errors
+
+
+def test_missing_file_names_the_path(tmp_path):
+    p = tmp_path / "nope" / "missing.toml"
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(p)
+    assert str(p) in str(e.value)
+
+
+def test_invalid_toml_names_the_path(tmp_path):
+    p = write(tmp_path, "lr = = 3\n[ppo\n", name="broken.toml")
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(p)
+    assert str(p) in str(e.value)
+    assert "TOML" in str(e.value)
+
+
+def test_duplicate_key_inline_table_then_plain_raises(tmp_path):
+    # the one layout where the duplicate is detected: a table's key seen before a plain key
+    p = write(tmp_path, "ppo = { clip = 0.1 }\nclip = 0.3\n")
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(p)
+    assert "given twice" in names_key(e, "clip")
+
+
+@pytest.mark.xfail(strict=True, reason="BUG common/config.py _flatten: keys from a sub-table are merged "
+                                       "with dict.update, so a key given in two tables (or top level "
+                                       "and a table) silently takes the last value")
+@pytest.mark.parametrize("text", ["clip = 0.1\n[ppo]\nclip = 0.3\n", "[a]\nclip = 0.1\n[b]\nclip = 0.3\n"])
+def test_duplicate_key_across_tables_raises(tmp_path, text):
+    with pytest.raises(ConfigError) as e:
+        TrainConfig.load(write(tmp_path, text))
+    names_key(e, "clip")
+
+
+# ---------------------------------------------------------------------------- round trip / frozen
+
+
+def test_to_toml_round_trips_defaults(tmp_path):
+    cfg = TrainConfig()
+    p = write(tmp_path, cfg.to_toml(), name="resolved.toml")
+    assert TrainConfig.load(p) == cfg
+
+
+def test_to_toml_round_trips_non_defaults(tmp_path):
+    cfg = TrainConfig.load(overrides=[
+        'env=C:\\data\\my "demos".npz', "lr=3.5e-05", "vail_beta_lr=1e-07", "discriminator=gail",
+        "normalize_advantages=false", "eval_deterministic=false", "heldout_seed=123456789",
+        "log_std_init=-1.25", "runtime=ray", "seed=42", "clip=0.15",
+    ])
+    assert cfg.env == 'C:\\data\\my "demos".npz'
+    text = cfg.to_toml()
+    parsed = tomllib.loads(text)
+    assert set(parsed) == {f.name for f in dataclasses.fields(TrainConfig)}
+    loaded = TrainConfig.load(write(tmp_path, text, name="resolved.toml"))
+    assert loaded == cfg
+    assert loaded.to_dict() == cfg.to_dict()
+    assert loaded != TrainConfig()
+
+
+def test_to_dict_has_every_field():
+    d = TrainConfig().to_dict()
+    assert d["lr"] == 1e-4 and d["discriminator"] == "vail"
+    assert set(d) == {f.name for f in dataclasses.fields(TrainConfig)}
+
+
+def test_config_is_frozen():
+    cfg = TrainConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.lr = 0.5
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        setattr(cfg, "iterations", 1)
+    assert cfg.lr == 1e-4 and cfg.iterations == 3000
+
+
+def test_replace_returns_a_new_config():
+    cfg = TrainConfig()
+    other = cfg.replace(seed=9)
+    assert other.seed == 9 and cfg.seed == 0 and other is not cfg

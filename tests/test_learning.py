@@ -1,0 +1,54 @@
+"""Short learning tests: they fail if the learner stops learning."""
+import numpy as np
+import torch
+
+from common.config import TrainConfig
+from common.demos import generate_experts
+from common.envs import circle_spec
+from learner import metrics
+from learner.sampler import build_expert_arrays
+from learner.update import Learner
+
+
+def _silhouette(learner, arrays, modes_of_traj, rng):
+    idx = rng.integers(0, arrays.num_windows, size=600)
+    with torch.no_grad():
+        mu, _ = learner.nets.encoder(torch.from_numpy(arrays.window_features(idx)))
+    return metrics.silhouette(mu.numpy(), modes_of_traj[arrays.window_trajectory(idx)])
+
+
+def test_encoder_separates_circle_modes_with_cvae_and_contrastive_steps():
+    es = generate_experts("circle", per_mode=48, seed=3)
+    cfg = TrainConfig(demos_per_mode=48, lr=1e-3, seed=0)
+    arrays = build_expert_arrays(es, window=cfg.window, history=5)
+    learner = Learner(cfg, circle_spec(), arrays)
+    rng = np.random.default_rng(0)
+    before = _silhouette(learner, arrays, es.modes, rng)
+    nll_first = None
+    for step in range(300):
+        st = learner.representation_step()
+        nll_first = st["loss/cvae_nll"] if nll_first is None else nll_first
+    after = _silhouette(learner, arrays, es.modes, rng)
+    assert after >= 0.5, (before, after)
+    assert after > before + 0.1
+    assert st["loss/cvae_nll"] < nll_first - 1.0   # the policy decoder learned the expert actions
+
+
+def test_update_moves_discriminator_towards_expert_vs_policy():
+    """A few full updates on fixed rollouts: the discriminator's BCE drops."""
+    from actors.worker import RolloutWorker
+    es = generate_experts("circle", per_mode=16, seed=4)
+    cfg = TrainConfig(demos_per_mode=16, actors=2, envs_per_actor=2, horizon=32, minibatch=32,
+                      disc_lr=1e-3, disc_minibatch=32, seed=1)
+    arrays = build_expert_arrays(es, window=cfg.window, history=5)
+    learner = Learner(cfg, circle_spec(), arrays)
+    w = RolloutWorker(spec=circle_spec(), expert=arrays, num_envs=4, latent_dim=2, actor_index=0, seed=1)
+    w.set_weights(learner.actor_weights(), learner.version)
+    rollouts = w.rollout_split(32, 2)
+    first = learner.update(rollouts)
+    for _ in range(15):
+        last = learner.update(rollouts)
+    assert last["disc/loss"] < first["disc/loss"] - 0.05
+    assert learner.version == 16
+    for k in ("loss/ppo", "loss/value", "loss/cvae_nll", "loss/contrastive", "disc/acc_expert", "reward/mean"):
+        assert np.isfinite(last[k]), k

@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+
+from common.demos import ExpertSet, generate_experts
+from learner.sampler import ExpertSampler, build_expert_arrays
+
+
+def _toy_set(lengths=(7, 5, 9)):
+    pos = []
+    for i, L in enumerate(lengths):
+        t = np.arange(L, dtype=np.float64)
+        pos.append(np.stack([t + 100 * i, -t], axis=1))
+    return ExpertSet(positions=tuple(pos), actions=None, modes=np.arange(len(lengths)),
+                     mode_names=tuple(f"m{i}" for i in range(len(lengths))), env="custom", source="toy")
+
+
+def test_window_numbering_and_features():
+    es = _toy_set()
+    x = build_expert_arrays(es, window=3, history=2)
+    # steps per trajectory = points - 1: 6, 4, 8 -> windows 4, 2, 6
+    assert list(x.step_offsets) == [0, 6, 10, 18]
+    assert list(x.window_offsets) == [0, 4, 6, 12]
+    assert x.num_windows == 12
+    # window 5 is trajectory 1, start step 1
+    assert x.window_trajectory(np.array([0, 3, 4, 5, 6, 11])).tolist() == [0, 0, 1, 1, 2, 2]
+    f = x.window_features(np.array([5]))[0].reshape(3, -1)   # per step: state(2 points x 2) + action(2)
+    # trajectory 1 positions: (100 + t, -t); state at step k (history 2) = [p_{k-1}, p_k]
+    for j, k in enumerate([1, 2, 3]):
+        expect_state = [100 + k - 1, -(k - 1), 100 + k, -k]
+        np.testing.assert_allclose(f[j, :4], expect_state)
+        np.testing.assert_allclose(f[j, 4:], [1.0, -1.0])  # displacement action
+    with pytest.raises(IndexError):
+        x.window_features(np.array([12]))
+
+
+def test_too_short_trajectory_is_an_error():
+    es = _toy_set(lengths=(7, 3))
+    with pytest.raises(ValueError, match="trajectory 1"):
+        build_expert_arrays(es, window=3, history=2)
+
+
+def test_pair_labels_match_trajectories():
+    es = generate_experts("circle", per_mode=8, seed=0)
+    x = build_expert_arrays(es, window=4, history=5)
+    s = ExpertSampler(x, np.random.default_rng(0))
+    i1, i2, y = s.pairs(400)
+    t1, t2 = x.window_trajectory(i1), x.window_trajectory(i2)
+    assert y.sum() == 200
+    np.testing.assert_array_equal(y == 1, t1 != t2)
+    assert np.all(i1[y == 0] >= 0) and np.all(i2 < x.num_windows)
+
+
+def test_expert_steps_windows_come_from_same_trajectory():
+    es = _toy_set()
+    x = build_expert_arrays(es, window=3, history=2)
+    s = ExpertSampler(x, np.random.default_rng(1))
+    states, actions, win = s.expert_steps(300)
+    # trajectory i has x coordinates 100*i + t, so the state tells the trajectory
+    traj_of_state = (states[:, -2] // 100).astype(int)
+    np.testing.assert_array_equal(traj_of_state, x.window_trajectory(win))
+
+
+def test_trajectory_steps_cover_whole_trajectory():
+    es = _toy_set()
+    x = build_expert_arrays(es, window=3, history=2)
+    s = ExpertSampler(x, np.random.default_rng(2))
+    idx, rows = s.trajectory_steps(200, 30)
+    traj = x.window_trajectory(idx)
+    lo, hi = x.step_offsets[traj][:, None], x.step_offsets[traj + 1][:, None]
+    assert np.all((rows >= lo) & (rows < hi))
+    # rows reach outside the window itself (whole trajectory, not just the window)
+    start = x.window_rows(idx)[:, None]
+    assert np.any((rows < start) | (rows >= start + 3))
+    # every step of trajectory 2 gets drawn
+    t2 = rows[traj == 2].ravel()
+    assert set(t2.tolist()) == set(range(10, 18))

@@ -1,0 +1,60 @@
+import numpy as np
+import torch
+
+from actors.worker import RolloutWorker
+from common.config import TrainConfig
+from common.demos import generate_experts
+from common.envs import traffic_spec
+from learner.sampler import build_expert_arrays
+from learner.update import Learner
+
+
+def _setup(num_envs=3):
+    es = generate_experts("traffic", per_mode=6, seed=0)
+    cfg = TrainConfig(env="traffic", demos_per_mode=6, actors=1, envs_per_actor=num_envs, horizon=40,
+                      minibatch=8, seed=0)
+    arrays = build_expert_arrays(es, window=cfg.window, history=5)
+    learner = Learner(cfg, traffic_spec(), arrays)
+    w = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=num_envs, latent_dim=2, actor_index=5, seed=0)
+    w.set_weights(learner.actor_weights(), 3)
+    return learner, w, arrays
+
+
+def test_rollout_shapes_version_and_one_latent_per_episode():
+    learner, w, arrays = _setup()
+    r = w.rollout(200)   # traffic episodes last <= 80 steps, so several end
+    assert r.actor == 5 and r.version == 3
+    assert r.obs.shape == (200, 3, 10) and r.actions.shape == (200, 3, 2) and r.eps.shape == (200, 3, 2)
+    assert r.dones.any()
+    for b in range(3):
+        ends = np.flatnonzero(r.dones[:, b])
+        bounds = [0] + (ends + 1).tolist() + [200]
+        for s, e in zip(bounds[:-1], bounds[1:]):
+            if e > s:
+                assert np.all(r.window_idx[s:e, b] == r.window_idx[s, b])
+                assert np.all(r.eps[s:e, b] == r.eps[s, b])
+        # a new episode draws a new latent
+        for t in ends[ends < 199]:
+            assert not np.array_equal(r.eps[t, b], r.eps[t + 1, b])
+    assert len(r.episode_lengths) == int(r.dones.sum())
+
+
+def test_numpy_actor_matches_torch_policy_log_prob_and_latent():
+    learner, w, arrays = _setup()
+    r = w.rollout(30)
+    obs = torch.from_numpy(r.obs.reshape(-1, 10))
+    act = torch.from_numpy(r.actions.reshape(-1, 2))
+    feats = torch.from_numpy(arrays.window_features(r.window_idx.reshape(-1)))
+    with torch.no_grad():
+        mu, logvar = learner.nets.encoder(feats)
+        z = mu + (0.5 * logvar).exp() * torch.from_numpy(r.eps.reshape(-1, 2))
+        logp = learner.nets.policy.log_prob(obs, z, act)
+    np.testing.assert_allclose(logp.numpy(), r.logp.reshape(-1), rtol=1e-4, atol=1e-4)
+
+
+def test_split_rollout_matches_parts():
+    learner, w, _ = _setup(num_envs=4)
+    parts = w.rollout_split(50, 2)
+    assert [p.actor for p in parts] == [5, 6]
+    assert all(p.obs.shape == (50, 2, 10) for p in parts)
+    assert sum(len(p.episode_lengths) for p in parts) == sum(int(p.dones.sum()) for p in parts)
