@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.envs import KinematicSpec, KinematicVecEnv
-from common.networks import NumpyActorModel
+from common.numpy_policy import NumpyActorModel
 from common.trajectory import Rollout
 from learner.sampler import ExpertArrays
 

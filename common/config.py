@@ -11,6 +11,7 @@ values raise :class:`ConfigError` naming the key and what is allowed, before any
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import sys
 from dataclasses import dataclass, field, fields
@@ -132,8 +133,10 @@ class TrainConfig:
                     data.update(_flatten(tomllib.load(fh), str(p)))
             except FileNotFoundError:
                 raise ConfigError(f"config file {p} does not exist") from None
-            except tomllib.TOMLDecodeError as exc:
+            except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
                 raise ConfigError(f"config file {p} is not valid TOML: {exc}") from None
+            except OSError as exc:
+                raise ConfigError(f"config file {p} cannot be read: {exc.strerror or exc}") from None
         data.update({k: v for k, v in cli.items() if v is not None})
         for item in overrides or []:
             key, sep, raw = item.partition("=")
@@ -173,12 +176,12 @@ def describe_keys() -> str:
 def _flatten(data: Mapping[str, Any], origin: str, prefix: str = "") -> dict[str, Any]:
     flat: dict[str, Any] = {}
     for k, v in data.items():
-        if isinstance(v, Mapping):
-            flat.update(_flatten(v, origin, prefix))  # tables group keys; names stay flat
-        else:
-            if k in flat:
-                raise ConfigError(f"{origin}: key {k!r} given twice")
-            flat[k] = v
+        # tables only group keys; names stay flat, so a name may appear once in the whole file
+        items = _flatten(v, origin, prefix).items() if isinstance(v, Mapping) else [(k, v)]
+        for name, value in items:
+            if name in flat:
+                raise ConfigError(f"{origin}: key {name!r} given twice")
+            flat[name] = value
     return flat
 
 
@@ -220,8 +223,14 @@ def _coerce(f: dataclasses.Field, v: Any, origin: str) -> Any:
     raise AssertionError(f"unhandled config type {typ}")  # pragma: no cover
 
 
+_TYPES = {"bool": (bool,), "int": (int,), "float": (int, float), "str": (str,)}
+
+
 def _check_value(f: dataclasses.Field, v: Any) -> None:
     m = f.metadata
+    typ = f.type if isinstance(f.type, str) else f.type.__name__
+    if not isinstance(v, _TYPES[typ]) or (typ != "bool" and isinstance(v, bool)):
+        raise ConfigError(f"{f.name}={v!r} must be of type {typ}")
     if isinstance(v, float) and not math.isfinite(v):
         raise ConfigError(f"{f.name}={v!r} must be finite")
     if m.get("choices") is not None and v not in m["choices"]:
@@ -242,5 +251,5 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return json.dumps(v)   # JSON string escapes are valid TOML basic-string escapes
     return repr(v)

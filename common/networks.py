@@ -187,46 +187,5 @@ def parameter_bytes(module: nn.Module) -> int:
     return sum(p.numel() * p.element_size() for p in module.parameters())
 
 
-# --- numpy inference (actors need no torch) ------------------------------------------------
-def _np_mlp(weights: dict[str, np.ndarray], prefix: str, x: np.ndarray) -> np.ndarray:
-    idx = sorted({int(k[len(prefix):].split(".")[0]) for k in weights
-                  if k.startswith(prefix) and k.endswith(".weight")})
-    for j, i in enumerate(idx):
-        x = x @ weights[f"{prefix}{i}.weight"].T + weights[f"{prefix}{i}.bias"]
-        if j < len(idx) - 1:
-            np.maximum(x, 0.0, out=x)
-    return x
-
-
-class NumpyActorModel:
-    """Policy and encoder forward passes in numpy from :meth:`Nets.actor_weights`."""
-
-    def __init__(self, weights: dict[str, np.ndarray], *, obs_dim: int, act_dim: int,
-                 latent_dim: int, window: int) -> None:
-        self.w = weights
-        self.obs_dim, self.act_dim, self.latent_dim, self.window = obs_dim, act_dim, latent_dim, window
-        self.obs_mean, self.obs_std = weights["policy.obs_norm.mean"], weights["policy.obs_norm.std"]
-        self.act_mean, self.act_std = weights["policy.act_norm.mean"], weights["policy.act_norm.std"]
-        self.log_std = weights["policy.log_std"]
-        self.std = np.exp(self.log_std)
-
-    def encode(self, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n = windows.shape[0]
-        w = windows.reshape(n, self.window, self.obs_dim + self.act_dim)
-        obs = (w[..., : self.obs_dim] - self.obs_mean) / self.obs_std
-        act = (w[..., self.obs_dim:] - self.act_mean) / self.act_std
-        h = _np_mlp(self.w, "encoder.net.", np.concatenate([obs, act], -1).reshape(n, -1).astype(np.float32))
-        mu, logvar = h[:, : self.latent_dim], np.clip(h[:, self.latent_dim:], -20.0, 5.0)
-        return mu, logvar
-
-    def act(self, obs: np.ndarray, z: np.ndarray, rng: np.random.Generator | None,
-            deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Returns (raw actions, log-probs in the standardized space)."""
-        x = np.concatenate([(obs - self.obs_mean) / self.obs_std, z], -1).astype(np.float32)
-        mean = _np_mlp(self.w, "policy.net.", x)
-        if deterministic or rng is None:
-            u = mean
-        else:
-            u = mean + self.std * rng.standard_normal(mean.shape).astype(np.float32)
-        logp = (-0.5 * ((u - mean) / self.std) ** 2 - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        return u * self.act_std + self.act_mean, logp.astype(np.float32)
+# numpy inference for actors lives in common/numpy_policy.py (actors need no torch)
+from common.numpy_policy import NumpyActorModel  # noqa: E402,F401  (re-export)

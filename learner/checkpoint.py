@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 
 FORMAT = "mmgail-checkpoint-v1"
-_NAME = re.compile(r"^ckpt_(\d{8})\.pt$")
+_NAME = re.compile(r"^ckpt_(\d{8,})\.pt$")
 
 
 class CheckpointError(RuntimeError):
@@ -37,11 +37,15 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
 
 
 def save_checkpoint(run_dir: str | Path, iteration: int, payload: dict, *, keep: int) -> Path:
+    if keep < 1:
+        raise ValueError(f"keep={keep} must be >= 1")
+    if iteration < 0:
+        raise ValueError(f"iteration={iteration} must be >= 0")
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     final = d / f"ckpt_{iteration:08d}.pt"
     tmp = d / f".tmp_{final.name}.{os.getpid()}"
-    data = {"format": FORMAT, "iteration": int(iteration), **payload}
+    data = {**payload, "format": FORMAT, "iteration": int(iteration)}
     try:
         with open(tmp, "wb") as fh:
             torch.save(data, fh)

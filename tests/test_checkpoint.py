@@ -277,3 +277,14 @@ def test_payload_with_rng_string_and_tensors_reads_back_equal(tmp_path):
     assert np.array_equal(fresh.random(5), rng.random(5))
     # tensors are on the CPU
     assert all(t.device.type == "cpu" for t in got["nets"].values())
+
+
+def test_large_iteration_numbers_stay_visible_and_payload_cannot_override(tmp_path):
+    save_checkpoint(tmp_path, 5, {"iteration": 99, "format": "x"}, keep=3)
+    save_checkpoint(tmp_path, 123456789, {}, keep=3)
+    paths = list_checkpoints(tmp_path)
+    assert [p.name for p in paths] == ["ckpt_00000005.pt", "ckpt_123456789.pt"]
+    data = read_checkpoint(paths[0])
+    assert data["iteration"] == 5
+    with pytest.raises(ValueError):
+        save_checkpoint(tmp_path, 6, {}, keep=0)

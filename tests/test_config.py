@@ -241,21 +241,19 @@ def test_invalid_toml_names_the_path(tmp_path):
 
 
 def test_duplicate_key_inline_table_then_plain_raises(tmp_path):
-    # the one layout where the duplicate is detected: a table's key seen before a plain key
     p = write(tmp_path, "ppo = { clip = 0.1 }\nclip = 0.3\n")
     with pytest.raises(ConfigError) as e:
         TrainConfig.load(p)
     assert "given twice" in names_key(e, "clip")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG common/config.py _flatten: keys from a sub-table are merged "
-                                       "with dict.update, so a key given in two tables (or top level "
-                                       "and a table) silently takes the last value")
-@pytest.mark.parametrize("text", ["clip = 0.1\n[ppo]\nclip = 0.3\n", "[a]\nclip = 0.1\n[b]\nclip = 0.3\n"])
+@pytest.mark.parametrize("text", ["clip = 0.1\n[ppo]\nclip = 0.3\n", "[a]\nclip = 0.1\n[b]\nclip = 0.3\n",
+                                  "[a.x]\nclip = 0.1\n[b.y]\nclip = 0.3\n"])
 def test_duplicate_key_across_tables_raises(tmp_path, text):
+    # tables only group keys: one name may appear once in the whole file
     with pytest.raises(ConfigError) as e:
         TrainConfig.load(write(tmp_path, text))
-    names_key(e, "clip")
+    assert "given twice" in names_key(e, "clip")
 
 
 # ---------------------------------------------------------------------------- round trip / frozen
@@ -302,3 +300,29 @@ def test_replace_returns_a_new_config():
     cfg = TrainConfig()
     other = cfg.replace(seed=9)
     assert other.seed == 9 and cfg.seed == 0 and other is not cfg
+
+
+# ---------------------------------------------------------------------------- regressions
+
+
+def test_direct_construction_checks_types():
+    for bad in ({"iterations": 1.5}, {"iterations": "5"}, {"normalize_advantages": "no"}, {"lr": True}):
+        with pytest.raises(ConfigError) as e:
+            TrainConfig().replace(**bad)
+        assert next(iter(bad)) in str(e.value)
+
+
+def test_unreadable_config_paths_are_config_errors(tmp_path):
+    with pytest.raises(ConfigError, match=str(tmp_path)):
+        TrainConfig.load(tmp_path)                     # a directory
+    p = tmp_path / "bin.toml"
+    p.write_bytes(b'lr = "\xff\xfe"\n')
+    with pytest.raises(ConfigError, match="bin.toml"):
+        TrainConfig.load(p)
+
+
+def test_control_characters_round_trip(tmp_path):
+    cfg = TrainConfig(env="a\nb\t\"c\u00e9.npz")
+    p = tmp_path / "r.toml"
+    p.write_text(cfg.to_toml())
+    assert TrainConfig.load(p) == cfg

@@ -1,0 +1,74 @@
+"""The Ray rollout actor: a thin wrapper around :class:`actors.worker.RolloutWorker` that streams
+its rollouts to the learner over ZeroMQ (PUSH -> the learner's PULL socket).
+
+It imports neither torch nor anything that does: the policy and encoder run in numpy from the
+weights the learner publishes (one ``ray.put`` per version). Every rollout call returns a small
+acknowledgement through Ray; the trajectory itself travels as one msgpack message over ZeroMQ.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+from actors.worker import RolloutWorker
+from common.wire import encode_rollout
+
+SEND_HWM = 4            # messages queued per actor before send() blocks (backpressure)
+SEND_TIMEOUT_MS = 120_000
+
+
+class RolloutActor:
+    """Plain class; :func:`remote_actor_class` turns it into a Ray actor."""
+
+    def __init__(self, *, actor_index: int, endpoint: str, spec, expert, num_envs: int, latent_dim: int,
+                 seed: int, curve: dict | None = None) -> None:
+        import zmq
+        self.actor_index = actor_index
+        self.worker = RolloutWorker(spec=spec, expert=expert, num_envs=num_envs, latent_dim=latent_dim,
+                                    actor_index=actor_index, seed=seed)
+        self._ctx = zmq.Context.instance()
+        self._sock = self._ctx.socket(zmq.PUSH)
+        self._sock.setsockopt(zmq.SNDHWM, SEND_HWM)
+        self._sock.setsockopt(zmq.LINGER, 0)
+        self._sock.setsockopt(zmq.SNDTIMEO, SEND_TIMEOUT_MS)
+        if curve:
+            self._sock.curve_secretkey = curve["client_secret"]
+            self._sock.curve_publickey = curve["client_public"]
+            self._sock.curve_serverkey = curve["server_public"]
+        self._sock.connect(endpoint)
+        self._version = -1
+
+    def rollout(self, weights: dict, version: int, horizon: int, seed_words: list[int] | None) -> dict:
+        t0 = time.perf_counter()
+        if version != self._version:
+            self.worker.set_weights(weights, version)
+            self._version = version
+        if seed_words is not None:
+            self.worker.reseed(seed_words)
+        r = self.worker.rollout(horizon)
+        msg = encode_rollout(r)
+        self._sock.send(msg, copy=False)
+        return {"actor": self.actor_index, "version": version, "steps": r.num_steps, "bytes": len(msg),
+                "seconds": time.perf_counter() - t0, "pid": os.getpid()}
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def close(self) -> None:
+        self._sock.close(linger=0)
+
+
+def remote_actor_class(*, num_cpus: float, max_restarts: int):
+    import ray
+    return ray.remote(num_cpus=num_cpus, max_restarts=max_restarts, max_task_retries=0)(RolloutActor)
+
+
+def derive_seed_words(seed: int, version: int, actor: int) -> list[int]:
+    """The per-rollout seed of sync mode: a function of run seed, policy version and actor index."""
+    return [int(seed), int(version), int(actor), 0x5EED]
+
+
+__all__ = ["RolloutActor", "remote_actor_class", "derive_seed_words", "np"]
