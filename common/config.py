@@ -89,6 +89,21 @@ class TrainConfig:
     # --- runtime ------------------------------------------------------------------------
     runtime: str = _f("inline", "Runtime: 'inline' (one process) or 'ray' (distributed).",
                       choices=("inline", "ray"))
+    mode: str = _f("sync", "Ray runtime: 'sync' (exact on-policy PPO, reproducible) or 'async' (overlap rollouts "
+                   "with updates).", choices=("sync", "async"))
+    max_policy_lag: int = _f(2, "async: rollouts more than this many versions behind are dropped (and counted).",
+                             lo=0)
+    metrics_port: int = _f(9400, "Prometheus /metrics port of the learner (0 = pick a free one, -1 = off).",
+                           lo=-1, hi=65535)
+    metrics_address: str = _f("127.0.0.1", "Address the /metrics endpoint binds to.")
+    bind_address: str = _f("127.0.0.1", "Interface the learner's trajectory socket binds to (cluster mode: "
+                           "an address the actors can reach).")
+    actor_timeout_s: float = _f(120.0, "A rollout not answered within this many seconds marks its actor hung; "
+                                "it is killed and restarted.", lo=1)
+    max_restarts: int = _f(3, "Ray restarts of a failed actor before it is replaced by a new one.", lo=0)
+    actor_num_cpus: float = _f(0.25, "CPUs Ray reserves per rollout actor (8 x 0.25 fills 2 cores).",
+                               lo=0, hi=64)
+    ray_num_cpus: int = _f(2, "CPUs of the single-node Ray that local mode starts.", lo=1, hi=4096)
     torch_threads: int = _f(1, "torch intra-op threads of the learner.", lo=1, hi=256)
     checkpoint_every: int = _f(100, "Write a checkpoint every this many iterations.", lo=1)
     keep_checkpoints: int = _f(3, "Checkpoints kept in the run directory.", lo=1)

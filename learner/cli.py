@@ -17,7 +17,7 @@ class UserError(Exception):
 def _user_errors() -> tuple[type[BaseException], ...]:
     from common.demos import DemoFileError
     from learner.checkpoint import CheckpointError
-    from learner.inline import RunDirError
+    from learner.session import RunDirError
     return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, FileNotFoundError)
 
 
@@ -39,16 +39,19 @@ def cmd_train(args) -> int:
         cfg_file = run_dir / "config.toml"
         if not cfg_file.is_file():
             raise UserError(f"--resume {run_dir}: no config.toml there; is it a run directory?")
-        cfg = TrainConfig.load(cfg_file, args.set, iterations=args.iterations)
+        cfg = TrainConfig.load(cfg_file, args.set, iterations=args.iterations, runtime=args.runtime,
+                               actors=args.actors, metrics_port=args.metrics_port, mode=args.mode)
     else:
         cfg = TrainConfig.load(args.config, args.set, env=args.env, iterations=args.iterations,
-                               seed=args.seed, runtime=args.runtime)
+                               seed=args.seed, runtime=args.runtime, actors=args.actors,
+                               metrics_port=args.metrics_port, mode=args.mode)
         run_dir = Path(args.out) if args.out else Path("runs") / f"{Path(cfg.env).stem}-seed{cfg.seed}"
     if cfg.runtime == "ray":
-        raise UserError("--runtime ray is not available yet (the distributed runtime is being built); "
-                        "use --runtime inline")
-    from learner.inline import train_inline
-    train_inline(cfg, run_dir, resume=bool(args.resume))
+        from learner.service import train_ray
+        train_ray(cfg, run_dir, resume=bool(args.resume), address=args.address)
+    else:
+        from learner.inline import train_inline
+        train_inline(cfg, run_dir, resume=bool(args.resume))
     print(f"evaluate with: mmgail eval {run_dir}")
     return 0
 
@@ -112,6 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--iterations", type=int, help="PPO iterations (default 3000)")
     t.add_argument("--seed", type=int, help="seed (default 0)")
     t.add_argument("--runtime", choices=("inline", "ray"), help="inline (one process) or ray")
+    t.add_argument("--actors", type=int, help="rollout actors (default 8)")
+    t.add_argument("--mode", choices=("sync", "async"), help="ray runtime: sync (reproducible) or async")
+    t.add_argument("--address", help="Ray cluster address (e.g. auto); default: RAY_ADDRESS, else local mode")
+    t.add_argument("--metrics-port", type=int, help="Prometheus port (default 9400; 0 = any free port, -1 = off)")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
     t.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     t.set_defaults(func=cmd_train)

@@ -61,7 +61,6 @@ def test_resume_continues_iteration_count(tmp_path, capsys):
     (["--set", "no_such_key=1"], "no_such_key"),
     (["--set", "clip=0"], "clip"),
     (["--set", "discriminator=foo"], "discriminator"),
-    (["--runtime", "ray"], "not available yet"),
     (["--env", "nowhere.npz"], "nowhere.npz"),
     (["--env", "maze"], "maze"),
 ])

@@ -1,0 +1,28 @@
+# Ray cluster launcher config for `ray up deploy/ray-cluster.yaml` (on-premise / SSH nodes).
+# Fill in the host names, then:
+#   ray up deploy/ray-cluster.yaml
+#   ray job submit --address http://<head>:8265 --working-dir . -- mmgail train --runtime ray --address auto --out /tmp/runs/circle
+# The learner runs on the head node; its trajectory socket binds to `bind_address` and its
+# Prometheus endpoint listens on port 9400 (see deploy/prometheus.yml).
+cluster_name: mmgail
+provider:
+  type: local
+  head_ip: HEAD_HOST_OR_IP
+  worker_ips: [WORKER_1, WORKER_2]
+auth:
+  ssh_user: ubuntu
+min_workers: 2
+max_workers: 2
+upscaling_speed: 1.0
+idle_timeout_minutes: 30
+file_mounts:
+  "/opt/mmgail": "."
+setup_commands:
+  - cd /opt/mmgail && MMGAIL_EXTRAS= bash deploy/install.sh
+  - echo 'export PATH=/opt/mmgail/.venv/bin:$PATH' >> ~/.bashrc
+head_start_ray_commands:
+  - ray stop
+  - ray start --head --port=6379 --dashboard-host=0.0.0.0 --metrics-export-port=8080 --autoscaling-config=~/ray_bootstrap_config.yaml
+worker_start_ray_commands:
+  - ray stop
+  - ray start --address=$RAY_HEAD_IP:6379 --metrics-export-port=8080

@@ -1,0 +1,144 @@
+"""What every runtime shares: building the task and the learner, the run directory, resuming,
+checkpoints, the metrics log and the progress line."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from common.config import TrainConfig
+from learner.checkpoint import load_latest, save_checkpoint
+from learner.sampler import ExpertArrays, build_expert_arrays
+from learner.task import Task, load_task
+from learner.update import Learner
+
+
+class RunDirError(RuntimeError):
+    pass
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "w") as fh:
+        fh.write(text)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def progress_line(it: int, total: int, m: dict, sps: float) -> str:
+    nan = float("nan")
+    parts = [f"it {it:>5}/{total}", f"{sps:>7,.0f} steps/s",
+             f"reward {m.get('reward/mean', nan):.3f}",
+             f"D acc e/p {m.get('disc/acc_expert', nan):.2f}/{m.get('disc/acc_policy', nan):.2f}",
+             f"ppo {m.get('loss/ppo', nan):+.3f}"]
+    if "loss/cvae_nll" in m:
+        parts.append(f"nll {m['loss/cvae_nll']:+.2f}")
+    if "loss/contrastive" in m:
+        parts.append(f"sia {m['loss/contrastive']:.3f}")
+    parts.append(f"beta {m.get('disc/vail_beta', 0.0):.2e}")
+    if "rollout/episode_length" in m:
+        parts.append(f"ep_len {m['rollout/episode_length']:.0f}")
+    if "policy/lag" in m:
+        parts.append(f"lag {m['policy/lag']:.1f}")
+    return " | ".join(parts)
+
+
+@dataclass
+class TrainingSession:
+    cfg: TrainConfig
+    run_dir: Path
+    task: Task
+    expert: ExpertArrays
+    learner: Learner
+    log: Callable[[str], None]
+    start_iteration: int = 0
+    env_steps: int = 0
+    last_checkpoint: Path | None = None
+    rejected: dict = field(default_factory=dict)   # dropped stream messages by reason
+    _mlog: object = field(default=None, repr=False)
+    _t_start: float = field(default_factory=time.perf_counter, repr=False)
+
+    @classmethod
+    def open(cls, cfg: TrainConfig, run_dir: str | Path, *, resume: bool, runtime: str,
+             log: Callable[[str], None] = print) -> "TrainingSession":
+        run_dir = Path(run_dir)
+        torch.set_num_threads(cfg.torch_threads)
+        task = load_task(cfg)
+        expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
+        learner = Learner(cfg, task.spec, expert)
+        s = cls(cfg=cfg, run_dir=run_dir, task=task, expert=expert, learner=learner, log=log)
+        if resume:
+            path, state = load_latest(run_dir, warn=log)
+            if state.get("expert_digest") != task.train.digest():
+                raise RunDirError(f"{path}: trained on another expert set (digest differs); refusing to resume")
+            learner.load_state_dict(state["learner"])
+            s.start_iteration, s.env_steps = int(state["iteration"]), int(state.get("env_steps", 0))
+            s._trim_metrics_log(s.start_iteration)
+            log(f"resumed from {path} at iteration {s.start_iteration}")
+        elif (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir()):
+            raise RunDirError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _atomic_write(run_dir / "config.toml", cfg.to_toml())
+        info = {
+            "train_digest": task.train.digest(), "train_source": task.train.source,
+            "train_trajectories": task.train.num_trajectories,
+            "heldout_digest": task.heldout.digest(), "heldout_source": task.heldout.source,
+            "heldout_trajectories": task.heldout.num_trajectories,
+        }
+        _atomic_write(run_dir / "expert.json", json.dumps(info, indent=2) + "\n")
+        s._mlog = open(run_dir / "metrics.jsonl", "a")
+        log(f"run directory: {run_dir.resolve()}  (metrics: metrics.jsonl, checkpoints: checkpoints/)")
+        log(f"task {cfg.env}: {task.train.num_trajectories} expert trajectories, {expert.num_windows} windows; "
+            f"{cfg.actors} actors x {cfg.envs_per_actor} envs x {cfg.horizon} steps; runtime {runtime}")
+        return s
+
+    def _trim_metrics_log(self, upto: int) -> None:
+        """Drop log lines of iterations after the checkpoint we resume from (they will be redone)."""
+        path = self.run_dir / "metrics.jsonl"
+        if not path.is_file():
+            return
+        keep = []
+        for line in path.read_text().splitlines():
+            try:
+                if int(json.loads(line).get("iteration", 0)) <= upto:
+                    keep.append(line)
+            except (ValueError, AttributeError):
+                continue   # a torn last line from a crash
+        _atomic_write(path, "".join(k + "\n" for k in keep))
+
+    def record(self, it: int, metrics: dict, steps: int, dt: float) -> dict:
+        self.env_steps += steps
+        metrics.update({"iteration": it, "env_steps": self.env_steps, "time/iteration_s": dt,
+                        "throughput/steps_per_s": steps / dt if dt > 0 else 0.0,
+                        "time/wall_s": time.perf_counter() - self._t_start})
+        self._mlog.write(json.dumps(metrics) + "\n")
+        cfg = self.cfg
+        if it % cfg.log_every == 0 or it == cfg.iterations or it == self.start_iteration + 1:
+            self._mlog.flush()
+            self.log(progress_line(it, cfg.iterations, metrics, metrics["throughput/steps_per_s"]))
+        return metrics
+
+    def checkpoint(self, iteration: int) -> Path:
+        self._mlog.flush()
+        self.last_checkpoint = save_checkpoint(self.run_dir, iteration, {
+            "learner": self.learner.state_dict(), "config": self.cfg.to_dict(), "env_steps": self.env_steps,
+            "expert_digest": self.task.train.digest(), "spec_name": self.task.spec.name,
+        }, keep=self.cfg.keep_checkpoints)
+        return self.last_checkpoint
+
+    def close(self) -> None:
+        if self._mlog is not None:
+            self._mlog.close()
+            self._mlog = None
+
+
+def stderr_log(msg: str) -> None:
+    print(msg, file=sys.stderr)

@@ -1,0 +1,67 @@
+"""deploy/ files parse, and the names they reference exist in the code."""
+import json
+import re
+from pathlib import Path
+
+import yaml
+
+from common.config import TrainConfig
+from learner.cli import build_parser
+from learner.telemetry import METRIC_NAMES, Telemetry
+
+DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
+
+
+def _load(name):
+    return yaml.safe_load((DEPLOY / name).read_text())
+
+
+def test_yaml_files_parse_and_kuberay_api_version():
+    for f in sorted(DEPLOY.rglob("*.y*ml")):
+        assert yaml.safe_load(f.read_text()) is not None, f
+    for name, kind in (("kuberay/raycluster.yaml", "RayCluster"), ("kuberay/rayjob.yaml", "RayJob")):
+        doc = _load(name)
+        assert doc["apiVersion"] == "ray.io/v1" and doc["kind"] == kind
+
+
+def test_prometheus_scrapes_the_learner_default_port():
+    doc = _load("prometheus.yml")
+    targets = [t for job in doc["scrape_configs"] if job["job_name"] == "mmgail-learner"
+               for sc in job["static_configs"] for t in sc["targets"]]
+    assert targets == [f"127.0.0.1:{TrainConfig().metrics_port}"]
+
+
+def test_kuberay_exposes_metrics_port_and_uses_the_entry_point():
+    port = TrainConfig().metrics_port
+    head = _load("kuberay/raycluster.yaml")["spec"]["headGroupSpec"]["template"]
+    ports = [p["containerPort"] for c in head["spec"]["containers"] for p in c.get("ports", [])]
+    assert port in ports
+    assert head["metadata"]["annotations"]["prometheus.io/port"] == str(port)
+    job = _load("kuberay/rayjob.yaml")
+    entry = job["spec"]["entrypoint"].split()
+    assert entry[:2] == ["mmgail", "train"]
+    # every flag of the entry point is one the CLI knows, and every --set key exists
+    args = build_parser().parse_args(entry[1:])
+    TrainConfig.load(None, args.set)
+    assert (DEPLOY.parent / "pyproject.toml").read_text().count('mmgail = "learner.cli:main"') == 1
+
+
+def test_dashboard_metric_names_exist():
+    dash = json.loads((DEPLOY / "grafana" / "dashboards" / "mmgail.json").read_text())
+    exprs = [t["expr"] for p in dash["panels"] for t in p["targets"]]
+    used = {m for e in exprs for m in re.findall(r"mmgail_[a-z_]+", e)}
+    assert used and used <= set(METRIC_NAMES), used - set(METRIC_NAMES)
+    # and METRIC_NAMES is exactly what Telemetry registers
+    registered = {m.name for m in Telemetry().registry.collect()}
+    counters = {n[: -len("_total")] for n in METRIC_NAMES if n.endswith("_total")}
+    assert registered == {n for n in METRIC_NAMES if not n.endswith("_total")} | counters
+    for panel in ("Env steps per second", "Policy lag (versions)", "Losses", "Discriminator accuracy",
+                  "VAIL beta and KL", "Actors alive / restarts", "Rejected messages", "Seconds since last checkpoint"):
+        assert panel in [p["title"] for p in dash["panels"]]
+
+
+def test_grafana_provisioning_points_at_the_dashboard_datasource():
+    ds = _load("grafana/provisioning/datasources/prometheus.yml")["datasources"][0]
+    dash = json.loads((DEPLOY / "grafana" / "dashboards" / "mmgail.json").read_text())
+    uids = {t["datasource"]["uid"] for p in dash["panels"] for t in p["targets"]}
+    assert uids == {ds["uid"]}
