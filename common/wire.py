@@ -355,7 +355,7 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
 
     # 8. nonfinite
     for name in _FLOAT_FIELDS:
-        if False:
+        if not np.isfinite(out[name]).all():
             raise WireError("nonfinite", f"arrays.{name} contains NaN or inf")
 
     # 9. unknown_actor

@@ -149,6 +149,13 @@ class _Fleet:
                 pass
 
 
+def expected_message_bytes(cfg: TrainConfig, spec) -> int:
+    """Upper estimate of one rollout message of this config (arrays plus msgpack overhead)."""
+    T, B = cfg.horizon, cfg.envs_per_actor
+    per_step = 4 * (spec.obs_dim + spec.act_dim + 1 + cfg.latent_dim) + 8 + 1 + 8
+    return T * B * per_step + 4 * B * spec.obs_dim + 4096
+
+
 def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, address: str | None = None,
               log: Callable[[str], None] = print) -> dict:
     import zmq
@@ -163,9 +170,11 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
     pull = ctx.socket(zmq.PULL)
     wspec = WireSpec(obs_dim=s.task.spec.obs_dim, act_dim=s.task.spec.act_dim, latent_dim=cfg.latent_dim,
                      num_actors=cfg.actors, num_windows=s.expert.num_windows, max_horizon=cfg.horizon,
-                     max_envs=cfg.envs_per_actor)
+                     max_envs=cfg.envs_per_actor, max_bytes=expected_message_bytes(cfg, s.task.spec) * 2)
     pull.setsockopt(zmq.RCVHWM, 4 * cfg.actors)
-    pull.setsockopt(zmq.MAXMSGSIZE, wspec.max_bytes)
+    # beyond this ZeroMQ itself drops the message and the connection; between max_bytes and this
+    # the decoder rejects it and counts it as "oversize"
+    pull.setsockopt(zmq.MAXMSGSIZE, wspec.max_bytes * 8)
     pull.setsockopt(zmq.LINGER, 0)
     port = pull.bind_to_random_port(f"tcp://{cfg.bind_address}")
     host = cfg.bind_address if cfg.bind_address not in ("0.0.0.0", "*") else socket.gethostbyname(socket.gethostname())
