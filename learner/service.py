@@ -157,7 +157,13 @@ def expected_message_bytes(cfg: TrainConfig, spec) -> int:
 
 
 def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, address: str | None = None,
-              log: Callable[[str], None] = print) -> dict:
+              log: Callable[[str], None] = print, on_ready: Callable[[dict], None] | None = None,
+              on_iteration: Callable[[int, dict], None] | None = None) -> dict:
+    """Train on Ray until ``cfg.iterations``; returns the last metrics dict.
+
+    ``on_ready({"endpoint", "metrics_port", "fleet"})`` and ``on_iteration(it, metrics)`` are
+    observation hooks (tests use them to inject faults); they must not change the config.
+    """
     import zmq
 
     from actors.ray_actor import derive_seed_words
@@ -179,6 +185,7 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
     port = pull.bind_to_random_port(f"tcp://{cfg.bind_address}")
     host = cfg.bind_address if cfg.bind_address not in ("0.0.0.0", "*") else socket.gethostbyname(socket.gethostname())
     endpoint = f"tcp://{host}:{port}"
+    mport = None
     if cfg.metrics_port >= 0:
         mport = tel.serve(cfg.metrics_port, cfg.metrics_address)
         log(f"metrics: http://{cfg.metrics_address}:{mport}/metrics")
@@ -191,6 +198,8 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
         fleet = _Fleet(cfg, s, endpoint, tel, log)
         tel.actors_alive.set(fleet.alive())
         log(f"{cfg.actors} rollout actors streaming to {endpoint}")
+        if on_ready is not None:
+            on_ready({"endpoint": endpoint, "metrics_port": mport, "fleet": fleet})
 
         def receive(timeout_ms: int) -> list:
             out = []
@@ -256,7 +265,8 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
                 metrics = learner.update(batch)
                 metrics.update({"time/rollout_s": t_wait, "policy/lag": lag,
                                 "actors/restarts": fleet.restarts, "actors/replaced": fleet.replacements,
-                                "stream/rejected": float(sum(s.rejected.values()))})
+                                "stream/rejected": float(sum(s.rejected.values())),
+                                **{f"stream/rejected/{k}": float(v) for k, v in s.rejected.items()}})
                 s.record(it, metrics, steps, time.perf_counter() - t0)
                 tel.env_steps.inc(steps)
                 tel.trajectories.inc(len(batch))
@@ -266,6 +276,8 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
                 if it % cfg.checkpoint_every == 0:
                     s.checkpoint(it)
                     tel.last_checkpoint.set(time.time())
+                if on_iteration is not None:
+                    on_iteration(it, metrics)
                 if stop.set:
                     log(f"stop requested: checkpointing at iteration {it}")
                     break

@@ -1,0 +1,228 @@
+"""Integration tests of the Ray runtime against one shared local Ray cluster (num_cpus=2)."""
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+from common.config import TrainConfig
+from common.trajectory import Rollout
+from common.wire import encode_rollout
+
+pytestmark = pytest.mark.ray
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    from learner.service import prepare_local_ray_env
+    prepare_local_ray_env()
+    import ray
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="warning")
+    yield ray
+    ray.shutdown()
+
+
+def tiny(**kw):
+    base = dict(runtime="ray", demos_per_mode=16, actors=8, horizon=32, minibatch=64, disc_minibatch=64,
+                iterations=4, metrics_port=-1, checkpoint_every=2, log_every=1, eval_trajectories=6,
+                eval_samples=4, seed=3)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def _lines(run_dir):
+    return [json.loads(x) for x in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_short_run_with_8_actors(ray_cluster, tmp_path):
+    from learner.service import train_ray
+    m = train_ray(tiny(), tmp_path / "r", log=lambda s: None)
+    assert m["iteration"] == 4 and m["env_steps"] == 4 * 8 * 32
+    assert m["policy/lag"] == 0.0
+    assert [x["iteration"] for x in _lines(tmp_path / "r")] == [1, 2, 3, 4]
+    assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == ["ckpt_00000002.pt", "ckpt_00000004.pt"]
+
+
+def test_async_mode_runs_and_bounds_lag(ray_cluster, tmp_path):
+    from learner.service import train_ray
+    m = train_ray(tiny(mode="async", max_policy_lag=2, iterations=5), tmp_path / "r", log=lambda s: None)
+    assert m["iteration"] == 5
+    assert all(x["policy/lag"] <= 2 for x in _lines(tmp_path / "r"))
+
+
+def test_killed_actors_are_restarted_and_training_continues(ray_cluster, tmp_path):
+    from learner.service import train_ray
+    seen = {}
+
+    def ready(info):
+        seen["fleet"] = info["fleet"]
+
+    def on_it(it, m):
+        fleet = seen["fleet"]
+        if it == 1:
+            ray_cluster.kill(fleet.handles[0], no_restart=False)
+        if it == 3:
+            os.kill(fleet.pids[1], signal.SIGKILL)
+
+    m = train_ray(tiny(iterations=6, actor_timeout_s=60), tmp_path / "r", log=lambda s: None,
+                  on_ready=ready, on_iteration=on_it)
+    assert m["iteration"] == 6
+    assert m["actors/restarts"] >= 2
+
+
+def _bad_messages(oversize_bytes, spec_obs=10):
+    good = Rollout(actor=0, version=0, obs=np.zeros((32, 1, spec_obs), np.float32), actions=np.zeros((32, 1, 2), np.float32),
+                   logp=np.zeros((32, 1), np.float32), dones=np.zeros((32, 1), bool),
+                   window_idx=np.zeros((32, 1), np.int64), eps=np.zeros((32, 1, 2), np.float32),
+                   last_obs=np.zeros((1, spec_obs), np.float32), episode_lengths=np.zeros(0, np.int64))
+    msg = msgpack.unpackb(encode_rollout(good), raw=False)
+    wrong_schema = dict(msg, schema=99)
+    nan = Rollout(**{**good.__dict__, "logp": np.full((32, 1), np.nan, np.float32)})
+    unknown = Rollout(**{**good.__dict__, "actor": 99})
+    shapes = Rollout(**{**good.__dict__, "obs": np.zeros((32, 1, 7), np.float32),
+                        "last_obs": np.zeros((1, 7), np.float32)})
+    return {
+        "garbage": b"\x00\xffnot msgpack at all" * 3,
+        "schema_version": msgpack.packb(wrong_schema),
+        "shape": encode_rollout(shapes),
+        "nonfinite": encode_rollout(nan),
+        "unknown_actor": encode_rollout(unknown),
+        "oversize": b"\x01" * (oversize_bytes),
+    }
+
+
+def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
+    import zmq
+    from common.envs import circle_spec
+    from learner.service import expected_message_bytes, train_ray
+    cfg = tiny(iterations=3)
+    # over the decoder's limit (2x the expected size) but under ZeroMQ's own cut-off (8x)
+    bad = _bad_messages(oversize_bytes=3 * expected_message_bytes(cfg, circle_spec()))
+    ctx = zmq.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 0)
+
+    def ready(info):
+        push.connect(info["endpoint"])
+        for payload in bad.values():
+            push.send(payload)
+
+    try:
+        m = train_ray(cfg, tmp_path / "r", log=lambda s: None, on_ready=ready)
+    finally:
+        push.close(0)
+        ctx.term()
+    assert m["iteration"] == 3
+    for reason in bad:
+        assert m.get(f"stream/rejected/{reason}", 0) >= 1, (reason, {k: v for k, v in m.items() if "rejected" in k})
+
+
+def test_sync_mode_is_reproducible(ray_cluster, tmp_path):
+    from learner.checkpoint import load_latest
+    from learner.service import train_ray
+    states = []
+    for name in ("a", "b"):
+        train_ray(tiny(iterations=3), tmp_path / name, log=lambda s: None)
+        states.append(load_latest(tmp_path / name)[1]["learner"]["nets"])
+    assert states[0].keys() == states[1].keys()
+    for k in states[0]:
+        assert torch.equal(states[0][k], states[1][k]), k
+
+
+def test_sigkill_then_resume_continues_iteration_count(ray_cluster, tmp_path):
+    address = ray_cluster.get_runtime_context().gcs_address
+    run = tmp_path / "r"
+    base = [sys.executable, "-m", "learner.cli", "train", "--runtime", "ray", "--address", address,
+            "--metrics-port", "-1"]
+    sets = ["--set", "demos_per_mode=16", "--set", "horizon=32", "--set", "checkpoint_every=2",
+            "--set", "disc_minibatch=64"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(base + ["--out", str(run), "--iterations", "200", *sets], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 240
+        while time.time() < deadline:
+            ck = sorted((run / "checkpoints").glob("ckpt_*.pt")) if (run / "checkpoints").exists() else []
+            if ck and int(ck[-1].stem.split("_")[1]) >= 4:
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail("no checkpoint at iteration >= 4 within 240 s")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    last = max(int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("ckpt_*.pt"))
+    target = last + 3
+    done = subprocess.run(base + ["--resume", str(run), "--iterations", str(target)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    its = [x["iteration"] for x in _lines(run)]
+    assert its == list(range(1, target + 1))
+    assert f"resumed from" in done.stdout and f"at iteration {last}" in done.stdout
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_real_prometheus_scrapes_growing_env_steps(ray_cluster, tmp_path):
+    prom = shutil.which("prometheus")
+    if prom is None:
+        if os.environ.get("CI"):
+            pytest.fail("prometheus is not installed (.ci/run installs Debian's package)")
+        pytest.skip("prometheus binary not installed")
+    from learner.service import train_ray
+    mport, pport = _free_port(), _free_port()
+    cfg_file = tmp_path / "prometheus.yml"
+    cfg_file.write_text(
+        "global:\n  scrape_interval: 1s\nscrape_configs:\n  - job_name: mmgail\n    static_configs:\n"
+        f"      - targets: ['127.0.0.1:{mport}']\n")
+    proc = subprocess.Popen([prom, f"--config.file={cfg_file}", f"--storage.tsdb.path={tmp_path / 'tsdb'}",
+                             f"--web.listen-address=127.0.0.1:{pport}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def query(q):
+        url = f"http://127.0.0.1:{pport}/api/v1/query?query={urllib.request.quote(q)}"
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return json.loads(r.read())["data"]["result"]
+
+    def on_it(it, m):
+        time.sleep(0.25)   # let a few scrapes land while the counter grows
+
+    try:
+        m = train_ray(tiny(iterations=30, metrics_port=mport), tmp_path / "r", log=lambda s: None,
+                      on_iteration=on_it)
+        deadline = time.time() + 20
+        values = []
+        while time.time() < deadline:
+            try:
+                res = query("mmgail_env_steps_total[2m]")
+            except OSError:
+                res = []
+            if res:
+                values = [float(v) for _, v in res[0]["values"]]
+                if len(values) >= 2 and values[-1] > values[0]:
+                    break
+            time.sleep(1)
+        assert len(values) >= 2 and values[-1] > values[0], values
+        assert values[-1] <= m["env_steps"]
+    finally:
+        proc.terminate()
+        proc.wait(10)
