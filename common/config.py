@@ -66,6 +66,10 @@ class TrainConfig:
     gamma: float = _f(0.99, "Discount factor.", lo=0, hi=1)
     gae_lambda: float = _f(0.95, "GAE lambda.", lo=0, hi=1)
     ent_coef: float = _f(0.001, "lambda_H, weight of the policy entropy bonus.", lo=0)
+    reward_scale: float = _f(0.01, "Multiplier on the discriminator reward before GAE. Rewards near 0.7 per "
+                             "step give returns near 65 at gamma 0.99, which a value net trained by Adam at "
+                             "1e-4 takes thousands of iterations to reach; 0.01 keeps returns near 1.",
+                             lo=0, lo_open=True)
     max_grad_norm: float = _f(0.5, "Gradient norm clip of every optimizer (0 = off).", lo=0)
     normalize_advantages: bool = _f(True, "Standardize advantages per minibatch.")
     # --- cVAE and contrastive terms -------------------------------------------------------
@@ -87,7 +91,7 @@ class TrainConfig:
     vail_beta_lr: float = _f(1e-5, "alpha_beta, step of the VAIL dual update of beta.", lo=0)
     vail_beta_init: float = _f(0.0, "Initial VAIL beta.", lo=0)
     # --- runtime ------------------------------------------------------------------------
-    runtime: str = _f("inline", "Runtime: 'inline' (one process) or 'ray' (distributed).",
+    runtime: str = _f("ray", "Runtime: 'ray' (distributed actor-learner; local mode when no cluster address) or 'inline' (one process, for debugging).",
                       choices=("inline", "ray"))
     mode: str = _f("sync", "Ray runtime: 'sync' (exact on-policy PPO, reproducible) or 'async' (overlap rollouts "
                    "with updates).", choices=("sync", "async"))

@@ -139,6 +139,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0)
     g.set_defaults(func=cmd_generate)
 
+    b = sub.add_parser("bench", help="measure throughput and memory; prints JSON")
+    b.add_argument("what", nargs="?", default="all", choices=("all", "wire", "rollout", "learner", "e2e"))
+    b.add_argument("--env", default="circle")
+    b.add_argument("--seconds", type=float, default=5.0, help="duration of each micro-benchmark")
+    b.add_argument("--actors", default="1,2,4,8", help="actor counts for the end-to-end runs")
+    b.add_argument("--iterations", type=int, default=12, help="iterations per end-to-end run (first 2 are warm-up)")
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    b.set_defaults(func=lambda a: __import__("learner.bench", fromlist=["main_bench"]).main_bench(a))
+
     d = sub.add_parser("demos", help="write a built-in task's expert demonstrations to .npz")
     d.add_argument("--env", default="circle")
     d.add_argument("--out", default="demos.npz")

@@ -140,9 +140,10 @@ class Learner:
             z = self._latent(win_feat, eps)
             logits, _ = nets.disc.logits_expert_is_high(obs, eff_actions, z, sample=False)
             rewards = losses.reward_from_logits(logits).view(T, B)
+            scaled = rewards * cfg.reward_scale
             values = nets.value(obs, z).view(T, B)
             last_values = nets.value(last_obs, z.view(T, B, -1)[-1])
-            adv, returns = losses.gae(rewards, values, dones, last_values, cfg.gamma, cfg.gae_lambda)
+            adv, returns = losses.gae(scaled, values, dones, last_values, cfg.gamma, cfg.gae_lambda)
             adv, returns = adv.reshape(N), returns.reshape(N)
 
         # 3. discriminator: expert (s, a | z = mean code of a window of the same trajectory) -----

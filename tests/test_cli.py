@@ -6,7 +6,7 @@ import pytest
 
 from learner.cli import main
 
-TINY = ["--set", "demos_per_mode=8", "--set", "actors=2", "--set", "horizon=16", "--set", "minibatch=16",
+TINY = ["--runtime", "inline", "--set", "demos_per_mode=8", "--set", "actors=2", "--set", "horizon=16", "--set", "minibatch=16",
         "--set", "disc_minibatch=16", "--set", "eval_trajectories=6", "--set", "eval_samples=4",
         "--set", "checkpoint_every=2", "--set", "log_every=1"]
 

@@ -111,7 +111,7 @@ def test_set_string_values_quoted_and_bare():
     assert TrainConfig.load(overrides=["env=traffic"]).env == "traffic"
     assert TrainConfig.load(overrides=["env='traffic'"]).env == "traffic"
     assert TrainConfig.load(overrides=['env="demos/x.npz"']).env == "demos/x.npz"
-    assert TrainConfig.load(overrides=["runtime=ray"]).runtime == "ray"
+    assert TrainConfig.load(overrides=["runtime=inline"]).runtime == "inline"
 
 
 @pytest.mark.parametrize("raw,expected", [("false", False), ("true", True), ("False", False),
@@ -269,7 +269,7 @@ def test_to_toml_round_trips_non_defaults(tmp_path):
     cfg = TrainConfig.load(overrides=[
         'env=C:\\data\\my "demos".npz', "lr=3.5e-05", "vail_beta_lr=1e-07", "discriminator=gail",
         "normalize_advantages=false", "eval_deterministic=false", "heldout_seed=123456789",
-        "log_std_init=-1.25", "runtime=ray", "seed=42", "clip=0.15",
+        "log_std_init=-1.25", "runtime=inline", "seed=42", "clip=0.15",
     ])
     assert cfg.env == 'C:\\data\\my "demos".npz'
     text = cfg.to_toml()

@@ -1,0 +1,186 @@
+"""``mmgail bench``: throughput and memory measurements, printed as one JSON object.
+
+- ``wire``: msgpack encode + decode (with full validation) of one default-size rollout message.
+- ``rollout``: env steps/s of one rollout worker (numpy policy, envs_per_actor envs).
+- ``learner``: learner updates/s and gradient steps/s on a fixed batch (D, PPO, cVAE, contrastive).
+- ``e2e``: end-to-end env steps/s of the Ray runtime in local mode, sync and async, for each actor
+  count, plus the peak RSS of the whole process tree (learner, raylet, GCS, actors).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.config import TrainConfig
+
+
+def _tree_rss_bytes(root_pid: int) -> int:
+    """RSS summed over ``root_pid`` and all its descendants (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    page = os.sysconf("SC_PAGE_SIZE")
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            ppid = int(fields[1])
+            with open(f"/proc/{d}/statm") as fh:
+                rss[int(d)] = int(fh.read().split()[1]) * page
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(ppid, []).append(int(d))
+    total, stack = 0, [root_pid]
+    while stack:
+        p = stack.pop()
+        total += rss.get(p, 0)
+        stack.extend(children.get(p, []))
+    return total
+
+
+class PeakRss:
+    def __init__(self, interval: float = 0.2) -> None:
+        self.peak = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, args=(interval,), daemon=True)
+
+    def _run(self, interval: float) -> None:
+        while not self._stop.is_set():
+            self.peak = max(self.peak, _tree_rss_bytes(os.getpid()))
+            self._stop.wait(interval)
+
+    def __enter__(self) -> "PeakRss":
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._t.join()
+        self.peak = max(self.peak, _tree_rss_bytes(os.getpid()))
+
+
+def _setup(cfg: TrainConfig):
+    from learner.sampler import build_expert_arrays
+    from learner.task import load_task
+    from learner.update import Learner
+    task = load_task(cfg)
+    expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
+    return task, expert, Learner(cfg, task.spec, expert)
+
+
+def bench_wire(cfg: TrainConfig, seconds: float) -> dict:
+    from actors.worker import RolloutWorker
+    from common.wire import WireSpec, decode_rollout, encode_rollout
+    task, expert, learner = _setup(cfg)
+    w = RolloutWorker(spec=task.spec, expert=expert, num_envs=cfg.envs_per_actor, latent_dim=cfg.latent_dim,
+                      actor_index=0, seed=0)
+    w.set_weights(learner.actor_weights(), 0)
+    r = w.rollout(cfg.horizon)
+    spec = WireSpec(obs_dim=task.spec.obs_dim, act_dim=task.spec.act_dim, latent_dim=cfg.latent_dim,
+                    num_actors=cfg.actors, num_windows=expert.num_windows)
+    n, nbytes, t0 = 0, 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        buf = encode_rollout(r)
+        decode_rollout(buf, spec, current_version=0)
+        n += 1
+        nbytes += len(buf)
+    dt = time.perf_counter() - t0
+    return {"message_bytes": len(buf), "messages_per_s": n / dt, "encode_decode_mb_per_s": nbytes / dt / 1e6}
+
+
+def bench_rollout(cfg: TrainConfig, seconds: float) -> dict:
+    from actors.worker import RolloutWorker
+    task, expert, learner = _setup(cfg)
+    w = RolloutWorker(spec=task.spec, expert=expert, num_envs=cfg.envs_per_actor, latent_dim=cfg.latent_dim,
+                      actor_index=0, seed=0)
+    w.set_weights(learner.actor_weights(), 0)
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        steps += w.rollout(cfg.horizon).num_steps
+    return {"envs_per_actor": cfg.envs_per_actor, "steps_per_s": steps / (time.perf_counter() - t0)}
+
+
+def bench_learner(cfg: TrainConfig, seconds: float) -> dict:
+    import torch
+    from actors.worker import RolloutWorker
+    torch.set_num_threads(cfg.torch_threads)
+    task, expert, learner = _setup(cfg)
+    w = RolloutWorker(spec=task.spec, expert=expert, num_envs=cfg.actors * cfg.envs_per_actor,
+                      latent_dim=cfg.latent_dim, actor_index=0, seed=0)
+    w.set_weights(learner.actor_weights(), 0)
+    batch = w.rollout_split(cfg.horizon, cfg.actors)
+    learner.update(batch)   # warm-up
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        learner.update(batch)
+        n += 1
+    dt = time.perf_counter() - t0
+    per_update = cfg.epochs * -(-cfg.batch_size // cfg.minibatch) + cfg.disc_epochs * -(-cfg.batch_size // cfg.disc_minibatch)
+    return {"updates_per_s": n / dt, "gradient_steps_per_s": n * per_update / dt,
+            "gradient_steps_per_update": per_update, "torch_threads": cfg.torch_threads}
+
+
+def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path) -> dict:
+    from learner.service import connect_ray, train_ray
+    import ray
+    started = connect_ray(cfg, None, log=lambda m: None)
+    out: dict = {}
+    try:
+        with PeakRss() as peak:
+            for mode in ("sync", "async"):
+                for n in actor_counts:
+                    c = cfg.replace(mode=mode, actors=n, iterations=iterations, metrics_port=-1,
+                                    checkpoint_every=10**9, log_every=10**9, minibatch=min(cfg.minibatch, n * cfg.envs_per_actor * cfg.horizon))
+                    run_dir = run_root / f"{mode}-{n}"
+                    t = {}
+
+                    def on_it(it, m, t=t):
+                        if it == 2:
+                            t["t0"], t["s0"] = time.perf_counter(), m["env_steps"]
+                        t["t1"], t["s1"] = time.perf_counter(), m["env_steps"]
+
+                    train_ray(c, run_dir, log=lambda m: None, on_iteration=on_it)
+                    out[f"{mode}_{n}_actors_env_steps_per_s"] = (t["s1"] - t["s0"]) / (t["t1"] - t["t0"])
+        out["peak_rss_bytes"] = peak.peak
+        out["peak_rss_gib"] = peak.peak / 2**30
+    finally:
+        if started:
+            ray.shutdown()
+    return out
+
+
+def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts: list[int], iterations: int,
+              run_root: Path) -> dict:
+    result: dict = {"machine": {"cpus": os.cpu_count()}, "config": {
+        "env": cfg.env, "actors": cfg.actors, "envs_per_actor": cfg.envs_per_actor, "horizon": cfg.horizon,
+        "epochs": cfg.epochs, "minibatch": cfg.minibatch}}
+    if "wire" in what:
+        result["wire"] = bench_wire(cfg, seconds)
+    if "rollout" in what:
+        result["rollout"] = bench_rollout(cfg, seconds)
+    if "learner" in what:
+        result["learner"] = bench_learner(cfg, seconds)
+    if "e2e" in what:
+        result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root)
+    return result
+
+
+def main_bench(args) -> int:
+    import tempfile
+    cfg = TrainConfig.load(None, args.set, env=args.env)
+    what = ["wire", "rollout", "learner", "e2e"] if args.what == "all" else [args.what]
+    with tempfile.TemporaryDirectory(prefix="mmgail-bench-") as tmp:
+        res = run_bench(what, cfg, seconds=args.seconds, actor_counts=[int(a) for a in args.actors.split(",")],
+                        iterations=args.iterations, run_root=Path(tmp))
+    print(json.dumps(res, indent=2))
+    return 0
+
+
+__all__ = ["main_bench", "run_bench", "PeakRss", "np"]
