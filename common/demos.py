@@ -340,7 +340,12 @@ def save_demos(es: ExpertSet, path) -> None:
         except FileNotFoundError:
             pass
         raise
-    try:  # make the rename itself durable where the platform allows it
+    fsync_dir(directory)
+
+
+def fsync_dir(directory) -> None:
+    """Make a rename inside ``directory`` durable, where the platform allows it."""
+    try:
         dir_fd = os.open(directory, os.O_RDONLY)
     except OSError:
         return

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import torch
 
+from common.demos import fsync_dir as _fsync_dir
+
 FORMAT = "mmgail-checkpoint-v1"
 _NAME = re.compile(r"^ckpt_(\d{8,})\.pt$")
 
@@ -86,14 +88,3 @@ def load_latest(run_dir: str | Path, *, warn=lambda msg: print(msg, file=sys.std
     raise CheckpointError(f"{run_dir}: no usable checkpoint:\n  " + "\n  ".join(errors))
 
 
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)

@@ -70,8 +70,6 @@ def train_inline(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,
     except KeyboardInterrupt:
         log(f"interrupted: checkpointing at iteration {done}")
     finally:
-        if done > s.start_iteration and (s.last_checkpoint is None or not s.last_checkpoint.name.endswith(f"{done:08d}.pt")):
-            s.checkpoint(done)
-        s.close()
+        s.finish(done)
     log(f"done: {done} iterations, {s.env_steps:,} env steps; checkpoints in {s.run_dir / 'checkpoints'}")
     return metrics

@@ -284,10 +284,7 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
     except KeyboardInterrupt:
         log(f"interrupted: checkpointing at iteration {done}")
     finally:
-        if done > s.start_iteration and (s.last_checkpoint is None
-                                         or not s.last_checkpoint.name.endswith(f"{done:08d}.pt")):
-            s.checkpoint(done)
-        s.close()
+        s.finish(done)
         if fleet is not None:
             fleet.shutdown()
         pull.close(linger=0)

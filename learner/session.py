@@ -134,6 +134,13 @@ class TrainingSession:
         }, keep=self.cfg.keep_checkpoints)
         return self.last_checkpoint
 
+    def finish(self, done: int) -> None:
+        """Checkpoint the last finished iteration unless that is already saved, then close."""
+        saved = self.last_checkpoint is not None and self.last_checkpoint.name == f"ckpt_{done:08d}.pt"
+        if done > self.start_iteration and not saved:
+            self.checkpoint(done)
+        self.close()
+
     def close(self) -> None:
         if self._mlog is not None:
             self._mlog.close()
