@@ -40,6 +40,11 @@ class RolloutActor:
             self._sock.curve_serverkey = curve["server_public"]
         self._sock.connect(endpoint)
         self._version = -1
+        try:
+            import ray
+            self._node = ray.get_runtime_context().get_node_id()
+        except Exception:   # outside Ray (tests of the plain class)
+            self._node = None
 
     def rollout(self, weights: dict, version: int, horizon: int, seed_words: list[int] | None) -> dict:
         t0 = time.perf_counter()
@@ -52,7 +57,7 @@ class RolloutActor:
         msg = encode_rollout(r)
         self._sock.send(msg, copy=False)
         return {"actor": self.actor_index, "version": version, "steps": r.num_steps, "bytes": len(msg),
-                "seconds": time.perf_counter() - t0, "pid": os.getpid()}
+                "seconds": time.perf_counter() - t0, "pid": os.getpid(), "node": self._node}
 
     def pid(self) -> int:
         return os.getpid()

@@ -80,6 +80,10 @@ class Policy(nn.Module):
         mean = self.net(torch.cat([self.obs_norm(obs), z], dim=-1))
         return torch.distributions.Normal(mean, self.clamped_log_std().exp().expand_as(mean), validate_args=False)
 
+    def normalized_mean(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The Gaussian's mean in the standardized action space."""
+        return self.net(torch.cat([self.obs_norm(obs), z], dim=-1))
+
     def log_prob(self, obs: torch.Tensor, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """log pi(a | s, z) of raw actions, summed over action dimensions (standardized space)."""
         return self.distribution(obs, z).log_prob(self.act_norm(actions)).sum(-1)

@@ -79,6 +79,7 @@ class _Fleet:
         self.replacements = 0
         self.pids: dict[int, int] = {}
         self.failures: dict[int, int] = {}
+        self.nodes: dict[int, str | None] = {}
 
     def _new(self, i: int):
         return self.cls.options(name=None).remote(
@@ -103,6 +104,7 @@ class _Fleet:
             try:
                 ack = self.ray.get(ref)
                 self.pids[i] = ack["pid"]
+                self.nodes[i] = ack.get("node")
                 acks.append(ack)
             except self.ray.exceptions.RayActorError as exc:
                 self._failed(i, f"actor {i} died ({type(exc).__name__})")
@@ -266,6 +268,7 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
                 metrics.update({"time/rollout_s": t_wait, "policy/lag": lag,
                                 "actors/restarts": fleet.restarts, "actors/replaced": fleet.replacements,
                                 "stream/rejected": float(sum(s.rejected.values())),
+                                "actors/nodes": float(len({n for n in fleet.nodes.values() if n})),
                                 **{f"stream/rejected/{k}": float(v) for k, v in s.rejected.items()}})
                 s.record(it, metrics, steps, time.perf_counter() - t0)
                 tel.env_steps.inc(steps)

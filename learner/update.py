@@ -12,6 +12,7 @@ It returns a flat dict of namespaced float metrics.
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Sequence
 
@@ -33,6 +34,19 @@ def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> N
                 act_mean=expert.actions.mean(0), act_std=expert.actions.std(0),
                 log_std_init=cfg.log_std_init, log_std_min=cfg.log_std_min,
                 disc_kind=cfg.discriminator, vail_dim=cfg.vail_dim)
+
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def gaussian_log_prob(u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """log N(u; mean, exp(log_std)^2) summed over the last dimension (diagonal Gaussian)."""
+    return (-0.5 * ((u - mean) / log_std.exp()).pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
+
+
+def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
+    """Entropy of a diagonal Gaussian with state-independent log-std."""
+    return (log_std + 0.5 + _HALF_LOG_2PI).sum()
 
 
 def _clip_step(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], loss: torch.Tensor,
@@ -77,34 +91,75 @@ class Learner:
     def actor_weights(self) -> dict[str, np.ndarray]:
         return self.nets.actor_weights()
 
-    def representation_loss(self) -> tuple[torch.Tensor, dict[str, float]]:
-        """lambda_1 * (NLL + beta_kl * KL) + lambda_2 * contrastive on fresh expert draws.
+    def _joint_forward(self, ppo_windows: torch.Tensor | None = None, ppo_eps: torch.Tensor | None = None,
+                       ppo_obs: torch.Tensor | None = None):
+        """The encoder and policy passes of one joint step, batched: ONE encoder pass over every
+        window the step needs (the PPO minibatch's, the cVAE term's, both sides of the contrastive
+        pairs) and ONE policy pass over every (s, z) row (the minibatch's and the cVAE term's).
 
-        NLL: z ~ q(z | window) reparameterized, log pi(a_t | s_t, z) over steps of the WHOLE
-        trajectory the window was cut from. Contrastive: window pairs, Y = 1 for different
-        trajectories. Terms whose weight is 0 are skipped.
+        Returns (representation loss, stats, z of the PPO rows, standardized policy means of the
+        PPO rows); the last two are None without PPO rows.
+
+        Representation loss = lambda_1 * (NLL + beta_kl * KL) + lambda_2 * contrastive. NLL: z ~
+        q(z | window) reparameterized, log pi(a_t | s_t, z) over steps of the WHOLE trajectory the
+        window was cut from. Contrastive: window pairs, Y = 1 for different trajectories. Terms
+        whose weight is 0 are skipped.
         """
         cfg, nets = self.cfg, self.nets
-        loss = torch.zeros(())
-        stats: dict[str, float] = {}
+        windows, sizes = [], []
+        if ppo_windows is not None:
+            windows.append(ppo_windows)
+            sizes.append(len(ppo_windows))
         if cfg.vae_coef > 0:
             vidx, rows = self.sampler.trajectory_steps(cfg.vae_windows, cfg.vae_steps)
-            vmu, vlogvar = nets.encoder(self._windows(vidx))
-            vz = vmu + (0.5 * vlogvar).exp() * torch.randn(vmu.shape, generator=self.gen)
-            rows_t = torch.from_numpy(rows)
-            vz_rep = vz[:, None, :].expand(-1, rows.shape[1], -1)
-            logp_e = nets.policy.log_prob(self._S[rows_t], vz_rep, self._A[rows_t])
-            vae, vst = losses.cvae_loss(logp_e, vmu, vlogvar, cfg.kl_coef)
-            loss = loss + cfg.vae_coef * vae
-            stats["loss/cvae_nll"] = float(vst["nll"])
-            stats["loss/cvae_kl"] = float(vst["kl"])
+            windows.append(self._windows(vidx))
+            sizes.append(len(vidx))
         if cfg.sia_coef > 0:
             i1, i2, y = self.sampler.pairs(cfg.sia_pairs)
-            mu_pair, _ = nets.encoder(self._windows(np.concatenate([i1, i2])))
-            m1, m2 = mu_pair.split(len(i1))
+            windows.append(self._windows(np.concatenate([i1, i2])))
+            sizes.append(2 * len(i1))
+        loss = torch.zeros(())
+        stats: dict[str, float] = {}
+        if not windows:
+            return loss, stats, None, None
+        mu_all, logvar_all = nets.encoder(torch.cat(windows))
+        mus, logvars = list(mu_all.split(sizes)), list(logvar_all.split(sizes))
+
+        obs_rows, z_rows, z_ppo = [], [], None
+        if ppo_windows is not None:
+            mu, logvar = mus.pop(0), logvars.pop(0)
+            z_ppo = mu + (0.5 * logvar).exp() * ppo_eps
+            obs_rows.append(ppo_obs)
+            z_rows.append(z_ppo)
+        if cfg.vae_coef > 0:
+            vmu, vlogvar = mus.pop(0), logvars.pop(0)
+            vz = vmu + (0.5 * vlogvar).exp() * torch.randn(vmu.shape, generator=self.gen)
+            rows_t = torch.from_numpy(rows.reshape(-1))
+            obs_rows.append(self._S[rows_t])
+            z_rows.append(vz.repeat_interleave(rows.shape[1], dim=0))
+        mean_ppo = None
+        if obs_rows:
+            means = nets.policy.normalized_mean(torch.cat(obs_rows), torch.cat(z_rows))
+            parts = list(means.split([len(o) for o in obs_rows]))
+            if ppo_windows is not None:
+                mean_ppo = parts.pop(0)
+            if cfg.vae_coef > 0:
+                logp_e = gaussian_log_prob(nets.policy.act_norm(self._A[rows_t]), parts.pop(0),
+                                           nets.policy.clamped_log_std()).view(rows.shape)
+                vae, vst = losses.cvae_loss(logp_e, vmu, vlogvar, cfg.kl_coef)
+                loss = loss + cfg.vae_coef * vae
+                stats["loss/cvae_nll"] = float(vst["nll"])
+                stats["loss/cvae_kl"] = float(vst["kl"])
+        if cfg.sia_coef > 0:
+            m1, m2 = mus.pop(0).split(len(i1))
             sia = losses.contrastive_loss(m1, m2, torch.from_numpy(y), cfg.sia_margin)
             loss = loss + cfg.sia_coef * sia
             stats["loss/contrastive"] = float(sia.detach())
+        return loss, stats, z_ppo, mean_ppo
+
+    def representation_loss(self) -> tuple[torch.Tensor, dict[str, float]]:
+        """The cVAE + contrastive terms alone, on fresh expert draws (see :meth:`_joint_forward`)."""
+        loss, stats, _, _ = self._joint_forward()
         return loss, stats
 
     def representation_step(self) -> dict[str, float]:
@@ -185,18 +240,16 @@ class Learner:
             perm = torch.randperm(N, generator=self.gen)
             for start in range(0, N, cfg.minibatch):
                 mb = perm[start:start + cfg.minibatch]
-                z_mb = self._latent(win_feat[mb], eps[mb])           # gradients reach the encoder
-                dist = nets.policy.distribution(obs[mb], z_mb)
-                logp_new = dist.log_prob(nets.policy.act_norm(actions[mb])).sum(-1)
+                # z is recomputed from (window, epsilon) so the PPO term's gradients reach the encoder
+                rep_loss, rst, z_mb, mean_mb = self._joint_forward(win_feat[mb], eps[mb], obs[mb])
+                log_std = nets.policy.clamped_log_std()
+                logp_new = gaussian_log_prob(nets.policy.act_norm(actions[mb]), mean_mb, log_std)
                 a_mb = adv[mb]
                 if cfg.normalize_advantages and len(mb) > 1:
                     a_mb = (a_mb - a_mb.mean()) / (a_mb.std() + 1e-8)
                 pg_loss, pst = losses.ppo_clip_loss(logp_new, logp_old[mb], a_mb, cfg.clip)
-                entropy = dist.entropy().sum(-1).mean()
-                loss = pg_loss - cfg.ent_coef * entropy
-
-                rep_loss, rst = self.representation_loss()
-                loss = loss + rep_loss
+                entropy = gaussian_entropy(log_std)
+                loss = pg_loss - cfg.ent_coef * entropy + rep_loss
                 for k, v in rst.items():
                     p_stats[k].append(v)
 

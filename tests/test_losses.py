@@ -445,3 +445,18 @@ def test_contrastive_gradient_direction():
     mu1 = t([[0.3, 0.0]]).requires_grad_(True)
     contrastive_loss(mu1, t([[0.0, 0.0]]), torch.tensor([1]), 0.5).backward()
     close(mu1.grad, [[-0.4, 0.0]], tol=1e-8)
+
+
+def test_gaussian_log_prob_and_entropy_match_torch_distributions():
+    from learner.update import gaussian_entropy, gaussian_log_prob
+    g = torch.Generator().manual_seed(0)
+    mean = torch.randn(5, 3, generator=g)
+    log_std = torch.randn(3, generator=g) * 0.5
+    u = torch.randn(5, 3, generator=g)
+    ref = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1)
+    torch.testing.assert_close(gaussian_log_prob(u, mean, log_std), ref)
+    ref_h = torch.distributions.Normal(mean, log_std.exp()).entropy().sum(-1)
+    torch.testing.assert_close(gaussian_entropy(log_std).expand(5), ref_h)
+    # hand value: standard normal at 0 in one dim = -0.5 * log(2 pi)
+    v = gaussian_log_prob(torch.zeros(1, 1), torch.zeros(1, 1), torch.zeros(1))
+    assert abs(float(v) + 0.5 * math.log(2 * math.pi)) < 1e-6
