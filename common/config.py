@@ -102,6 +102,8 @@ class TrainConfig:
     metrics_address: str = _f("127.0.0.1", "Address the /metrics endpoint binds to.")
     bind_address: str = _f("127.0.0.1", "Interface the learner's trajectory socket binds to (cluster mode: "
                            "an address the actors can reach).")
+    curve: bool = _f(False, "Encrypt and authenticate the trajectory stream with ZeroMQ CURVE (keys made per run "
+                     "and handed to the actors through Ray).")
     actor_timeout_s: float = _f(120.0, "A rollout not answered within this many seconds marks its actor hung; "
                                 "it is killed and restarted.", lo=1)
     max_restarts: int = _f(3, "Ray restarts of a failed actor before it is replaced by a new one.", lo=0)

@@ -65,7 +65,8 @@ def connect_ray(cfg: TrainConfig, address: str | None, log) -> bool:
 class _Fleet:
     """The rollout actors, their in-flight calls and their failures."""
 
-    def __init__(self, cfg: TrainConfig, s: TrainingSession, endpoint: str, tel: Telemetry, log) -> None:
+    def __init__(self, cfg: TrainConfig, s: TrainingSession, endpoint: str, tel: Telemetry, log,
+                 curve: dict | None = None) -> None:
         import ray
         from actors.ray_actor import remote_actor_class
         self.ray, self.cfg, self.log, self.tel = ray, cfg, log, tel
@@ -73,6 +74,7 @@ class _Fleet:
         self.expert_ref = ray.put(s.expert)
         self.spec = s.task.spec
         self.endpoint = endpoint
+        self.curve = curve
         self.handles = [self._new(i) for i in range(cfg.actors)]
         self.inflight: dict = {}          # ObjectRef -> (actor, submitted_at)
         self.restarts = 0
@@ -84,7 +86,8 @@ class _Fleet:
     def _new(self, i: int):
         return self.cls.options(name=None).remote(
             actor_index=i, endpoint=self.endpoint, spec=self.spec, expert=self.expert_ref,
-            num_envs=self.cfg.envs_per_actor, latent_dim=self.cfg.latent_dim, seed=self.cfg.seed)
+            num_envs=self.cfg.envs_per_actor, latent_dim=self.cfg.latent_dim, seed=self.cfg.seed,
+            curve=self.curve)
 
     def submit(self, i: int, weights_ref, version: int, seed_words) -> None:
         ref = self.handles[i].rollout.remote(weights_ref, version, self.cfg.horizon, seed_words)
@@ -184,6 +187,16 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
     # the decoder rejects it and counts it as "oversize"
     pull.setsockopt(zmq.MAXMSGSIZE, wspec.max_bytes * 8)
     pull.setsockopt(zmq.LINGER, 0)
+    curve = None
+    if cfg.curve:
+        if not zmq.has("curve"):
+            raise RayRuntimeError("curve=true but this libzmq was built without CURVE support")
+        server_public, server_secret = zmq.curve_keypair()
+        client_public, client_secret = zmq.curve_keypair()
+        pull.curve_server = True
+        pull.curve_secretkey = server_secret
+        pull.curve_publickey = server_public
+        curve = {"server_public": server_public, "client_public": client_public, "client_secret": client_secret}
     port = pull.bind_to_random_port(f"tcp://{cfg.bind_address}")
     host = cfg.bind_address if cfg.bind_address not in ("0.0.0.0", "*") else socket.gethostbyname(socket.gethostname())
     endpoint = f"tcp://{host}:{port}"
@@ -197,7 +210,7 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
     learner = s.learner
     pending: deque = deque()      # accepted rollouts not yet used (async)
     try:
-        fleet = _Fleet(cfg, s, endpoint, tel, log)
+        fleet = _Fleet(cfg, s, endpoint, tel, log, curve=curve)
         tel.actors_alive.set(fleet.alive())
         log(f"{cfg.actors} rollout actors streaming to {endpoint}")
         if on_ready is not None:

@@ -226,3 +226,23 @@ def test_real_prometheus_scrapes_growing_env_steps(ray_cluster, tmp_path):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_curve_stream_accepts_actors_and_shuts_out_plain_senders(ray_cluster, tmp_path):
+    import zmq
+    from learner.service import train_ray
+    ctx = zmq.Context()
+    push = ctx.socket(zmq.PUSH)
+    push.setsockopt(zmq.LINGER, 0)
+
+    def ready(info):
+        push.connect(info["endpoint"])          # no CURVE keys: the handshake fails
+        push.send(b"garbage from outside", zmq.NOBLOCK) if push.poll(0, zmq.POLLOUT) else None
+
+    try:
+        m = train_ray(tiny(iterations=2, curve=True), tmp_path / "r", log=lambda s: None, on_ready=ready)
+    finally:
+        push.close(0)
+        ctx.term()
+    assert m["iteration"] == 2
+    assert m["stream/rejected"] == 0.0

@@ -58,3 +58,13 @@ def test_split_rollout_matches_parts():
     assert [p.actor for p in parts] == [5, 6]
     assert all(p.obs.shape == (50, 2, 10) for p in parts)
     assert sum(len(p.episode_lengths) for p in parts) == sum(int(p.dones.sum()) for p in parts)
+
+
+def test_actor_modules_do_not_import_torch():
+    import subprocess
+    import sys
+    code = ("import sys, actors.ray_actor, actors.worker, common.wire, common.numpy_policy; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
