@@ -115,6 +115,9 @@ class TrainConfig:
     keep_checkpoints: int = _f(3, "Checkpoints kept in the run directory.", lo=1)
     log_every: int = _f(10, "Print a progress line every this many iterations.", lo=1)
     # --- evaluation ---------------------------------------------------------------------
+    eval_every: int = _f(0, "Quick evaluation (R-MSE/S-MSE on eval_quick held-out trajectories x eval_quick samples) "
+                         "every this many iterations during training, logged and exported; 0 = off.", lo=0)
+    eval_quick: int = _f(32, "Held-out trajectories and samples of the quick evaluation during training.", lo=1)
     eval_trajectories: int = _f(256, "Held-out expert trajectories used by R-MSE/S-MSE.", lo=1)
     eval_samples: int = _f(256, "Reconstructions (R-MSE) and prior samples (S-MSE) per trajectory.", lo=1)
     eval_deterministic: bool = _f(True, "Evaluate and generate with the policy mean (no action noise).")

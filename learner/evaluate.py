@@ -42,7 +42,7 @@ class LoadedRun:
     cfg: TrainConfig
     task: Task
     nets: Nets
-    checkpoint: Path
+    checkpoint: Path | None
     iteration: int
 
 
@@ -128,7 +128,8 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     det = cfg.eval_deterministic
     per_chunk = max(1, MAX_BATCH // K)
 
-    log(f"evaluating {run.checkpoint.name} (iteration {run.iteration}) on {n_gt} held-out trajectories x {K} samples")
+    name = run.checkpoint.name if run.checkpoint is not None else "current weights"
+    log(f"evaluating {name} (iteration {run.iteration}) on {n_gt} held-out trajectories x {K} samples")
     # R-MSE ------------------------------------------------------------------------------------
     acc_r = metrics.MinMseAccumulator(gts)
     for c0 in range(0, n_gt, per_chunk):
@@ -160,7 +161,8 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
                 cover_samples.append(metrics.align(block[i], len(gts[i])))
     s_mse = acc_s.mean()
     result: dict = {
-        "checkpoint": str(run.checkpoint), "iteration": run.iteration, "env": cfg.env,
+        "checkpoint": str(run.checkpoint) if run.checkpoint is not None else None,
+        "iteration": run.iteration, "env": cfg.env,
         "heldout_trajectories": n_gt, "samples": K, "deterministic_policy": det,
         "r_mse": r_mse, "s_mse": s_mse, "r_mse_x1e3": r_mse * 1e3, "s_mse_x1e3": s_mse * 1e3,
     }

@@ -115,6 +115,7 @@ class TrainingSession:
         _atomic_write(path, "".join(k + "\n" for k in keep))
 
     def record(self, it: int, metrics: dict, steps: int, dt: float) -> dict:
+        self.maybe_evaluate(it, metrics)
         self.env_steps += steps
         metrics.update({"iteration": it, "env_steps": self.env_steps, "time/iteration_s": dt,
                         "throughput/steps_per_s": steps / dt if dt > 0 else 0.0,
@@ -125,6 +126,25 @@ class TrainingSession:
             self._mlog.flush()
             self.log(progress_line(it, cfg.iterations, metrics, metrics["throughput/steps_per_s"]))
         return metrics
+
+    def maybe_evaluate(self, it: int, metrics: dict) -> None:
+        """The quick in-training evaluation (``eval_every``); adds ``eval/*`` to ``metrics``."""
+        cfg = self.cfg
+        if not cfg.eval_every or it % cfg.eval_every:
+            return
+        from learner.evaluate import LoadedRun, evaluate_run
+        self.learner.nets.eval()
+        try:
+            res = evaluate_run(LoadedRun(self.run_dir, cfg, self.task, self.learner.nets, None, it),
+                               trajectories=cfg.eval_quick, samples=cfg.eval_quick, seed=it, log=lambda m: None)
+        finally:
+            self.learner.nets.train()
+        metrics["eval/r_mse"], metrics["eval/s_mse"] = res["r_mse"], res["s_mse"]
+        if res.get("min_mode_share") is not None:
+            metrics["eval/min_mode_share"] = res["min_mode_share"]
+        if res.get("silhouette") is not None:
+            metrics["eval/silhouette"] = res["silhouette"]
+        self.log(f"eval at iteration {it}: r_mse {res['r_mse']:.3e}  s_mse {res['s_mse']:.3e}")
 
     def checkpoint(self, iteration: int) -> Path:
         self._mlog.flush()

@@ -67,6 +67,9 @@ class Telemetry:
             self.steps_per_second.set(m["throughput/steps_per_s"])
         if "policy/lag" in m:
             self.policy_lag.set(m["policy/lag"])
+        if "eval/r_mse" in m:
+            self.eval_r_mse.set(m["eval/r_mse"])
+            self.eval_s_mse.set(m["eval/s_mse"])
 
 
 METRIC_NAMES = (

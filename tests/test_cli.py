@@ -101,3 +101,10 @@ def test_demos_command_writes_loadable_file(tmp_path, capsys):
     assert main(["demos", "--env", "circle", "--out", str(out), "--per-mode", "3"]) == 0
     es = load_demos(out, min_length=5)
     assert es.num_trajectories == 9 and list(np.bincount(es.modes)) == [3, 3, 3]
+
+
+def test_quick_evaluation_during_training_is_logged(tmp_path):
+    rc, out = _train(tmp_path, "--set", "eval_every=3", "--set", "eval_quick=3")
+    assert rc == 0
+    last = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()][-1]
+    assert last["iteration"] == 3 and last["eval/r_mse"] >= 0 and 0 <= last["eval/min_mode_share"] <= 1
