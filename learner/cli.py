@@ -17,8 +17,9 @@ class UserError(Exception):
 def _user_errors() -> tuple[type[BaseException], ...]:
     from common.demos import DemoFileError
     from learner.checkpoint import CheckpointError
+    from learner.service import RayRuntimeError
     from learner.session import RunDirError
-    return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, FileNotFoundError)
+    return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, RayRuntimeError, FileNotFoundError)
 
 
 def _parse_z(text: str) -> list[list[float]]:

@@ -175,8 +175,23 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
     from common.wire import WireError, WireSpec, decode_rollout
 
     s = TrainingSession.open(cfg, run_dir, resume=resume, runtime=f"ray ({cfg.mode})", log=log)
-    started = connect_ray(cfg, address, log)
     tel = Telemetry()
+    mport = None
+    if cfg.metrics_port >= 0:   # first, so a busy port fails before Ray starts
+        try:
+            mport = tel.serve(cfg.metrics_port, cfg.metrics_address)
+        except OSError as exc:
+            s.close()
+            raise RayRuntimeError(f"cannot serve metrics on {cfg.metrics_address}:{cfg.metrics_port} "
+                                  f"({exc.strerror or exc}); pass --metrics-port 0 (any free port), another "
+                                  "port, or -1 (off)") from None
+        log(f"metrics: http://{cfg.metrics_address}:{mport}/metrics")
+    try:
+        started = connect_ray(cfg, address, log)
+    except Exception:
+        tel.close()
+        s.close()
+        raise
     ctx = zmq.Context()
     pull = ctx.socket(zmq.PULL)
     wspec = WireSpec(obs_dim=s.task.spec.obs_dim, act_dim=s.task.spec.act_dim, latent_dim=cfg.latent_dim,
@@ -200,10 +215,6 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
     port = pull.bind_to_random_port(f"tcp://{cfg.bind_address}")
     host = cfg.bind_address if cfg.bind_address not in ("0.0.0.0", "*") else socket.gethostbyname(socket.gethostname())
     endpoint = f"tcp://{host}:{port}"
-    mport = None
-    if cfg.metrics_port >= 0:
-        mport = tel.serve(cfg.metrics_port, cfg.metrics_address)
-        log(f"metrics: http://{cfg.metrics_address}:{mport}/metrics")
     fleet = None
     metrics: dict = {}
     done = s.start_iteration

@@ -246,3 +246,16 @@ def test_curve_stream_accepts_actors_and_shuts_out_plain_senders(ray_cluster, tm
         ctx.term()
     assert m["iteration"] == 2
     assert m["stream/rejected"] == 0.0
+
+
+def test_busy_metrics_port_is_a_clear_error_before_ray_starts(tmp_path, capsys):
+    from learner.cli import main
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        rc = main(["train", "--runtime", "ray", "--out", str(tmp_path / "r"), "--iterations", "1",
+                   "--metrics-port", str(port), "--set", "demos_per_mode=4"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert f"127.0.0.1:{port}" in err and "--metrics-port" in err and "Traceback" not in err
