@@ -129,8 +129,8 @@ def bench_learner(cfg: TrainConfig, seconds: float) -> dict:
 
 def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path) -> dict:
     from learner.service import connect_ray, train_ray
+    started = connect_ray(cfg, None, log=lambda m: None)   # sets Ray's environment before importing it
     import ray
-    started = connect_ray(cfg, None, log=lambda m: None)
     out: dict = {}
     try:
         with PeakRss() as peak:
