@@ -3,6 +3,10 @@
 - ``wire``: msgpack encode + decode (with full validation) of one default-size rollout message.
 - ``rollout``: env steps/s of one rollout worker (numpy policy, envs_per_actor envs).
 - ``learner``: learner updates/s and gradient steps/s on a fixed batch (D, PPO, cVAE, contrastive).
+- ``ppo``: the reference the throughput goal is stated against: ONE process, the same rollout
+  worker, networks and PPO hyperparameters (actors x envs_per_actor envs, horizon, epochs,
+  minibatch), policy and value only - no discriminator, no encoder, z from the prior, reward 0
+  (it measures speed, not learning). Env steps/s end to end (rollout + update).
 - ``e2e``: end-to-end env steps/s of the Ray runtime in local mode, sync and async, for each actor
   count, plus the peak RSS of the whole process tree (learner, raylet, GCS, actors).
 """
@@ -127,6 +131,61 @@ def bench_learner(cfg: TrainConfig, seconds: float) -> dict:
             "gradient_steps_per_update": per_update, "torch_threads": cfg.torch_threads}
 
 
+def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
+    import torch
+    from actors.worker import RolloutWorker
+    from learner import losses
+    from learner.update import gaussian_entropy, gaussian_log_prob
+    torch.set_num_threads(cfg.torch_threads)
+    task, expert, learner = _setup(cfg)
+    policy, value = learner.nets.policy, learner.nets.value
+    params = list(policy.parameters()) + list(value.parameters())
+    params = list({id(p): p for p in params}.values())
+    opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
+    w = RolloutWorker(spec=task.spec, expert=expert, num_envs=cfg.actors * cfg.envs_per_actor,
+                      latent_dim=cfg.latent_dim, actor_index=0, seed=0)
+    gen = torch.Generator().manual_seed(0)
+
+    def iteration() -> int:
+        w.set_weights(learner.actor_weights(), 0)
+        r = w.rollout(cfg.horizon)
+        T, B = r.obs.shape[:2]
+        N = T * B
+        obs = torch.from_numpy(r.obs.reshape(N, -1))
+        act = torch.from_numpy(r.actions.reshape(N, -1))
+        z = torch.randn(N, cfg.latent_dim, generator=gen)
+        logp_old = torch.from_numpy(r.logp.reshape(N))
+        with torch.no_grad():
+            values = value(obs, z).view(T, B)
+            last = value(torch.from_numpy(r.last_obs), z.view(T, B, -1)[-1])
+            adv, ret = losses.gae(torch.zeros(T, B), values, torch.from_numpy(r.dones), last,
+                                  cfg.gamma, cfg.gae_lambda)
+            adv, ret = adv.reshape(N), ret.reshape(N)
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(N, generator=gen)
+            for s in range(0, N, cfg.minibatch):
+                mb = perm[s:s + cfg.minibatch]
+                log_std = policy.clamped_log_std()
+                logp = gaussian_log_prob(policy.act_norm(act[mb]), policy.normalized_mean(obs[mb], z[mb]), log_std)
+                a = (adv[mb] - adv[mb].mean()) / (adv[mb].std() + 1e-8)
+                pg, _ = losses.ppo_clip_loss(logp, logp_old[mb], a, cfg.clip)
+                loss = pg - cfg.ent_coef * gaussian_entropy(log_std) + losses.value_loss(value(obs[mb], z[mb]), ret[mb])
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf"))
+                opt.step()
+        return N
+
+    iteration()   # warm-up
+    steps, n, t0 = 0, 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        steps += iteration()
+        n += 1
+    dt = time.perf_counter() - t0
+    return {"env_steps_per_s": steps / dt, "iterations_per_s": n / dt,
+            "note": "single process, policy+value PPO only (no discriminator/encoder), reward 0"}
+
+
 def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path) -> dict:
     from learner.service import connect_ray, train_ray
     started = connect_ray(cfg, None, log=lambda m: None)   # sets Ray's environment before importing it
@@ -167,6 +226,8 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
         result["rollout"] = bench_rollout(cfg, seconds)
     if "learner" in what:
         result["learner"] = bench_learner(cfg, seconds)
+    if "ppo" in what:
+        result["ppo"] = bench_ppo(cfg, seconds)
     if "e2e" in what:
         result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root)
     return result
@@ -175,7 +236,7 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
 def main_bench(args) -> int:
     import tempfile
     cfg = TrainConfig.load(None, args.set, env=args.env)
-    what = ["wire", "rollout", "learner", "e2e"] if args.what == "all" else [args.what]
+    what = ["wire", "rollout", "learner", "ppo", "e2e"] if args.what == "all" else [args.what]
     with tempfile.TemporaryDirectory(prefix="mmgail-bench-") as tmp:
         res = run_bench(what, cfg, seconds=args.seconds, actor_counts=[int(a) for a in args.actors.split(",")],
                         iterations=args.iterations, run_root=Path(tmp))

@@ -141,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.set_defaults(func=cmd_generate)
 
     b = sub.add_parser("bench", help="measure throughput and memory; prints JSON")
-    b.add_argument("what", nargs="?", default="all", choices=("all", "wire", "rollout", "learner", "e2e"))
+    b.add_argument("what", nargs="?", default="all", choices=("all", "wire", "rollout", "learner", "ppo", "e2e"))
     b.add_argument("--env", default="circle")
     b.add_argument("--seconds", type=float, default=5.0, help="duration of each micro-benchmark")
     b.add_argument("--actors", default="1,2,4,8", help="actor counts for the end-to-end runs")

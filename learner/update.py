@@ -68,10 +68,10 @@ class Learner:
         n = self.nets
         self.pe_params = list(n.policy.parameters()) + list(n.encoder.parameters())
         self.pe_params = list({id(p): p for p in self.pe_params}.values())
-        self.opt_pe = torch.optim.Adam(self.pe_params, lr=cfg.lr, foreach=True)
+        self.opt_pe = torch.optim.Adam(self.pe_params, lr=cfg.lr, fused=True)
         self.v_params = list(n.value.parameters())
-        self.opt_v = torch.optim.Adam(self.v_params, lr=cfg.value_lr, foreach=True)
-        self.opt_d = torch.optim.Adam(n.disc.parameters(), lr=cfg.disc_lr, foreach=True)
+        self.opt_v = torch.optim.Adam(self.v_params, lr=cfg.value_lr, fused=True)
+        self.opt_d = torch.optim.Adam(n.disc.parameters(), lr=cfg.disc_lr, fused=True)
         self.beta = float(cfg.vail_beta_init)
         self.rng = np.random.default_rng([cfg.seed, 7])
         self.sampler = ExpertSampler(expert, self.rng)
