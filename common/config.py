@@ -37,13 +37,33 @@ def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = No
 @dataclass(frozen=True)
 class TrainConfig:
     # --- data and environment -------------------------------------------------------------
-    env: str = _f("circle", "Task: 'circle', 'traffic', or a path to a demonstrations .npz file.")
+    env: str = _f("circle", "Task: 'circle', 'traffic', 'motion', or a path to a demonstrations .npz file.")
     demos_per_mode: int = _f(1024, "Expert demonstrations generated per mode (built-in tasks).", lo=1)
     demo_seed: int = _f(0, "Seed of the generated training expert set (built-in tasks).", lo=0)
     heldout_seed: int = _f(1_000_003, "Seed of the generated held-out expert set used only by evaluation.", lo=0)
     heldout_fraction: float = _f(
         0.1, "Share of a user's .npz trajectories kept out of training for evaluation.", lo=0.0, hi=0.5)
     max_steps: int = _f(0, "Episode length cap for a user's demos; 0 = longest demonstration.", lo=0)
+    # --- motion task (env = 'motion') -----------------------------------------------------
+    motion_source: str = _f("procedural", "Pose data of the motion task: 'procedural' (built-in walk/run "
+                            "generator), an AMASS .npz or BVH file, or a directory of them.")
+    motion_clips_per_mode: int = _f(300, "Procedural clips generated per gait (walk, run); the paper used 3,974 "
+                                    "real clips per mode.", lo=1)
+    motion_clip_frames: int = _f(128, "Frames of each procedural clip.", lo=8)
+    motion_fps: float = _f(30.0, "Frame rate the motion data is resampled to (and BVH output uses).", lo=1.0, hi=1000.0)
+    motion_segment: int = _f(256, "Longest expert trajectory (frames); longer clips are cut into segments.", lo=8)
+    motion_manifold: bool = _f(True, "Imitate on the learned motion manifold; false = directly on the 63-dim "
+                               "poses (the paper's 'w/o manifold' ablation).")
+    motion_margin: float = _f(0.1, "Valid region of the manifold: the box of the encoded training frames widened "
+                              "by this share of its range on each side; leaving it ends an episode.",
+                              lo=0.0, hi=10.0, lo_open=True)
+    manifold_dim: int = _f(8, "Dimension of the motion manifold (the pose VAE's latent space).", lo=1, hi=62)
+    manifold_hidden: int = _f(256, "Hidden units of the pose VAE's 2-layer encoder and decoder.", lo=8, hi=4096)
+    manifold_epochs: int = _f(32, "Training epochs of the pose VAE over all frames.", lo=1)
+    manifold_batch: int = _f(256, "Minibatch of the pose VAE.", lo=1)
+    manifold_lr: float = _f(1e-3, "Adam learning rate of the pose VAE.", lo=0.0, lo_open=True)
+    manifold_kl: float = _f(0.01, "Weight of the pose VAE's KL term (reconstruction is the standardized squared "
+                            "error summed over the 63 dims).", lo=0.0)
     # --- seeds and length ---------------------------------------------------------------
     seed: int = _f(0, "Seed of networks, rollouts and sampling.", lo=0)
     iterations: int = _f(3000, "PPO iterations (one batch of rollouts and one update each).", lo=1)

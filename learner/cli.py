@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import json
 import sys
 from pathlib import Path
@@ -45,8 +46,12 @@ def cmd_train(args) -> int:
     else:
         cfg = TrainConfig.load(args.config, args.set, env=args.env, iterations=args.iterations,
                                seed=args.seed, runtime=args.runtime, actors=args.actors,
-                               metrics_port=args.metrics_port, mode=args.mode)
-        run_dir = Path(args.out) if args.out else Path("runs") / f"{Path(cfg.env).stem}-seed{cfg.seed}"
+                               metrics_port=args.metrics_port, mode=args.mode,
+                               motion_manifold=False if args.no_manifold else None)
+        if args.no_manifold and cfg.env != "motion":
+            raise UserError(f"--no-manifold applies to --env motion, not {cfg.env!r}")
+        suffix = "-no-manifold" if cfg.env == "motion" and not cfg.motion_manifold else ""
+        run_dir = Path(args.out) if args.out else Path("runs") / f"{Path(cfg.env).stem}{suffix}-seed{cfg.seed}"
     if cfg.runtime == "ray":
         from learner.service import train_ray
         train_ray(cfg, run_dir, resume=bool(args.resume), address=args.address)
@@ -79,13 +84,30 @@ def cmd_generate(args) -> int:
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: no such run directory")
     run = load_run(run_dir)
-    z = np.asarray(_parse_z(args.z), dtype=np.float64)
+    length = args.length
+    if args.interpolate:
+        if args.z is not None:
+            raise UserError("give either --z or --interpolate Z1 Z2, not both")
+        z1, z2 = (np.asarray(_parse_z(t), dtype=np.float64) for t in args.interpolate)
+        if len(z1) != 1 or len(z2) != 1:
+            raise UserError("--interpolate takes two single codes, e.g. --interpolate -1,0 1,0")
+        n = 5 if args.steps is None else args.steps
+        if n < 2:
+            raise UserError(f"--steps {n}: an interpolation needs at least 2 codes")
+        alpha = np.linspace(0.0, 1.0, n)[:, None]
+        z = (1.0 - alpha) * z1 + alpha * z2
+    else:
+        if args.z is None:
+            raise UserError("give --z CODE[;CODE...] or --interpolate Z1 Z2")
+        z = np.asarray(_parse_z(args.z), dtype=np.float64)
+        if args.steps is not None:      # without --interpolate, --steps is the trajectory length
+            length = args.steps if length is None else length
     if z.shape[1] != run.cfg.latent_dim:
-        raise UserError(f"--z has {z.shape[1]} values per code; this run's latent dimension is {run.cfg.latent_dim}")
-    if args.steps is not None and args.steps < 1:
-        raise UserError(f"--steps {args.steps}: must be >= 1")
+        raise UserError(f"a code has {z.shape[1]} values; this run's latent dimension is {run.cfg.latent_dim}")
+    if length is not None and length < 1:
+        raise UserError(f"--length {length}: must be >= 1")
     out = Path(args.out) if args.out else run_dir / "generated"
-    info = generate(run, z, steps=args.steps, out_npz=out.with_suffix(".npz"), out_png=out.with_suffix(".png"),
+    info = generate(run, z, steps=length, out_npz=out.with_suffix(".npz"), out_png=out.with_suffix(".png"),
                     seed=args.seed)
     print(json.dumps(info, indent=2))
     return 0
@@ -111,7 +133,9 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a model", formatter_class=argparse.RawDescriptionHelpFormatter,
                        epilog="config keys (--set key=value or in FILE.toml):\n" + describe_keys())
     t.add_argument("--config", metavar="FILE.toml", help="TOML file with config keys")
-    t.add_argument("--env", help="circle | traffic | PATH.npz (default: circle)")
+    t.add_argument("--env", help="circle | traffic | motion | PATH.npz (default: circle)")
+    t.add_argument("--no-manifold", action="store_true",
+                   help="motion: imitate directly on the 63-dim poses (ablation; same as --set motion_manifold=false)")
     t.add_argument("--out", metavar="RUN_DIR", help="run directory (default: runs/<env>-seed<seed>)")
     t.add_argument("--iterations", type=int, help="PPO iterations (default 3000)")
     t.add_argument("--seed", type=int, help="seed (default 0)")
@@ -134,8 +158,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = sub.add_parser("generate", help="generate trajectories for given latent codes")
     g.add_argument("run_dir")
-    g.add_argument("--z", required=True, help="latent code, e.g. 0.3,-1.2 (several: '0,0;1,1')")
-    g.add_argument("--steps", type=int, help="steps to generate (default: the task's episode length)")
+    g.add_argument("--z", help="latent code, e.g. 0.3,-1.2 (several: '0,0;1,1')")
+    g.add_argument("--interpolate", nargs=2, metavar=("Z1", "Z2"),
+                   help="generate along the line from code Z1 to code Z2 (--steps codes, ends included)")
+    g.add_argument("--interpolate-from", help=argparse.SUPPRESS)
+    g.add_argument("--interpolate-to", help=argparse.SUPPRESS)
+    g.add_argument("--steps", type=int, help="with --interpolate: number of codes (default 5); "
+                   "otherwise: trajectory length (same as --length)")
+    g.add_argument("--length", type=int, help="steps to generate (default: the task's episode length)")
     g.add_argument("--out", help="output path without suffix (default: RUN_DIR/generated)")
     g.add_argument("--seed", type=int, default=0)
     g.set_defaults(func=cmd_generate)
@@ -158,8 +188,33 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+_CODE = re.compile(r"^\s*-?[0-9.]")
+
+
+def _protect_codes(argv: list[str]) -> list[str]:
+    """Let latent codes that start with '-' follow --z / --interpolate (argparse would read
+    '-1,0' as an option): rewrite them into the '--opt=value' form."""
+    out, i = [], 0
+    while i < len(argv):
+        a = argv[i]
+        if a == "--z" and i + 1 < len(argv) and _CODE.match(argv[i + 1]):
+            out.append(f"--z={argv[i + 1]}")
+            i += 2
+            continue
+        if a == "--interpolate" and i + 2 < len(argv) + 0 and all(_CODE.match(v) for v in argv[i + 1:i + 3]):
+            out.extend([f"--interpolate-from={argv[i + 1]}", f"--interpolate-to={argv[i + 2]}"])
+            i += 3
+            continue
+        out.append(a)
+        i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = _protect_codes(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
+    if getattr(args, "interpolate_from", None) is not None:
+        args.interpolate = [args.interpolate_from, args.interpolate_to]
     try:
         return args.func(args)
     except _user_errors() as exc:

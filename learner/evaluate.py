@@ -52,7 +52,7 @@ def load_run(run_dir: str | Path, *, cfg_overrides: dict | None = None) -> Loade
     cfg = TrainConfig.from_mapping(state["config"], origin=str(path))
     if cfg_overrides:
         cfg = cfg.replace(**cfg_overrides)
-    task = load_task(cfg)
+    task = load_task(cfg, run_dir, log=lambda m: None, must_have_manifold=True)
     if state.get("expert_digest") != task.train.digest():
         raise RuntimeError(f"{path}: the expert set rebuilt from the config differs from the one trained on")
     expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
@@ -183,10 +183,39 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
         result["mode_coverage"] = None
         result["silhouette"] = None
 
+    if task.motion is not None and held.modes is not None and len(np.unique(held.modes)) == 2:
+        result["interpolation"] = motion_interpolation(run, means, wmodes, starts, held.modes, rng)
+
     if figures_dir is not None:
         result["figures"] = _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high,
                                      figures_dir, rng)
     return result
+
+
+def motion_interpolation(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, starts: np.ndarray,
+                         traj_modes: np.ndarray, rng: np.random.Generator, *, points: int = 7) -> dict:
+    """Walk -> run interpolation check: z_a = mean code of mode 0's held-out windows, z_b of mode
+    1's; roll out from a start of mode 0 with (1 - alpha) z_a + alpha z_b for ``points`` alphas;
+    decode; cadence (Hz) = dominant frequency of the decoded left-hip flexion. Reports whether
+    the cadence changes monotonically with alpha."""
+    from learner.motion_out import cadence_hz, episode_length
+    cfg, task = run.cfg, run.task
+    za, zb = means[wmodes == 0].mean(0), means[wmodes == 1].mean(0)
+    alpha = np.linspace(0.0, 1.0, points)
+    z = (1.0 - alpha)[:, None] * za + alpha[:, None] * zb
+    start = starts[np.flatnonzero(traj_modes == 0)[0]]
+    steps = 2 * task.spec.max_steps       # longer than training episodes: finer frequency resolution
+    pos = rollout_positions(run.nets, task.spec, z, np.repeat(start[None], points, axis=0), steps,
+                            deterministic=cfg.eval_deterministic, rng=rng)
+    cad, lens = [], []
+    for traj in pos:
+        n = episode_length(traj)
+        lens.append(n)
+        cad.append(cadence_hz(task.motion.to_poses(traj[:n]), task.motion.fps))
+    d = np.diff([c if c is not None else np.nan for c in cad])
+    mono = bool(np.all(d > 0) or np.all(d < 0)) if not np.any(np.isnan(d)) else False
+    return {"alpha": alpha.tolist(), "z": z.tolist(), "cadence_hz": cad, "frames": lens,
+            "monotonic": mono, "steps": steps}
 
 
 def _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, out: Path, rng) -> list[str]:
@@ -248,4 +277,9 @@ def generate(run: LoadedRun, z: np.ndarray, *, steps: int | None, out_npz: Path,
     np.savez(out_npz, positions=pos, z=z)
     figures.plot_generated(out_png, list(pos), [f"z={np.array2string(zz, precision=2)}" for zz in z],
                            f"{Path(run.cfg.env).stem}: generated trajectories")
-    return {"npz": str(out_npz), "png": str(out_png), "steps": steps, "z": z.tolist()}
+    info = {"npz": str(out_npz), "png": str(out_png), "steps": steps, "z": z.tolist()}
+    if run.task.motion is not None:
+        from learner.motion_out import write_motion_outputs
+        info["motion"] = write_motion_outputs(run.task, pos, z, out_npz.with_suffix(""),
+                                              title=f"{Path(run.cfg.env).stem}: decoded motion")
+    return info

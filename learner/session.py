@@ -71,7 +71,9 @@ class TrainingSession:
              log: Callable[[str], None] = print) -> "TrainingSession":
         run_dir = Path(run_dir)
         torch.set_num_threads(cfg.torch_threads)
-        task = load_task(cfg)
+        if not resume and (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir()):
+            raise RunDirError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+        task = load_task(cfg, run_dir, log=log, must_have_manifold=resume)
         expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
         learner = Learner(cfg, task.spec, expert)
         s = cls(cfg=cfg, run_dir=run_dir, task=task, expert=expert, learner=learner, log=log)
