@@ -64,6 +64,21 @@ class TrainConfig:
     manifold_lr: float = _f(1e-3, "Adam learning rate of the pose VAE.", lo=0.0, lo_open=True)
     manifold_kl: float = _f(0.01, "Weight of the pose VAE's KL term (reconstruction is the standardized squared "
                             "error summed over the 63 dims).", lo=0.0)
+    # --- model --------------------------------------------------------------------------
+    model: str = _f("ours", "Model: 'ours' (GAIL+VAIL+cVAE+contrastive), 'ours-no-sia' (without the contrastive "
+                    "loss), 'gail' (z from the prior, no encoder), 'infogail' (z from the prior, posterior "
+                    "q(z|window) and a mutual-information reward), 'bc' (maximum likelihood, z from the prior), "
+                    "'cvae-bc' (cVAE with a bidirectional-GRU trajectory encoder, the policy as decoder).",
+                    choices=("ours", "ours-no-sia", "gail", "infogail", "bc", "cvae-bc"))
+    info_coef: float = _f(0.1, "infogail: weight of log q(z | window) added to the discriminator reward.", lo=0)
+    bc_iterations: int = _f(100_000, "bc / cvae-bc: gradient steps (the paper's 100,000).", lo=1)
+    bc_batch: int = _f(256, "bc: expert (s, a) pairs per gradient step (the paper's 256).", lo=1)
+    cvae_bc_trajectories: int = _f(16, "cvae-bc: whole expert trajectories per gradient step (the GRU reads each "
+                                   "one end to end; on a CPU its cost grows with their length, hardly with "
+                                   "their number).", lo=1)
+    bc_lr: float = _f(1e-3, "bc / cvae-bc: Adam step size.", lo=0, lo_open=True, hi=1)
+    gru_hidden: int = _f(128, "cvae-bc: hidden units of the 2-layer bidirectional GRU trajectory encoder.",
+                         lo=4, hi=4096)
     # --- seeds and length ---------------------------------------------------------------
     seed: int = _f(0, "Seed of networks, rollouts and sampling.", lo=0)
     iterations: int = _f(3000, "PPO iterations (one batch of rollouts and one update each).", lo=1)

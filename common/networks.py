@@ -163,27 +163,85 @@ class Encoder(nn.Module):
         return mu, logvar.clamp(-20.0, 5.0)
 
 
-class Nets(nn.Module):
-    """All learner networks, sharing the normalizers."""
+class TrajectoryEncoder(nn.Module):
+    """cvae-bc's q(z | whole trajectory): a 2-layer bidirectional GRU over the standardized (s, a)
+    steps; the last layer's final forward and backward states -> (mu, logvar)."""
 
-    def __init__(self, dims: Dims, *, obs_mean, obs_std, act_mean, act_std, log_std_init: float,
-                 log_std_min: float, disc_kind: str, vail_dim: int) -> None:
+    def __init__(self, dims: Dims, obs_norm: Normalizer, act_norm: Normalizer, hidden: int) -> None:
         super().__init__()
         self.dims = dims
+        self.obs_norm, self.act_norm = obs_norm, act_norm
+        self.gru = nn.GRU(dims.obs_dim + dims.act_dim, hidden, num_layers=2, bidirectional=True, batch_first=True)
+        self.head = nn.Linear(2 * hidden, 2 * dims.latent_dim)
+
+    def forward(self, obs: torch.Tensor, actions: torch.Tensor, lengths: torch.Tensor
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """obs (n, L, obs_dim), actions (n, L, act_dim) zero-padded after ``lengths`` (n,)."""
+        x = torch.cat([self.obs_norm(obs), self.act_norm(actions)], dim=-1)
+        packed = nn.utils.rnn.pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
+        _, h = self.gru(packed)                     # (layers * 2, n, hidden)
+        mu, logvar = self.head(torch.cat([h[-2], h[-1]], dim=-1)).chunk(2, dim=-1)
+        return mu, logvar.clamp(-20.0, 5.0)
+
+
+PRIOR_LATENT_MODELS = ("gail", "infogail", "bc")
+"""Models whose policy gets z straight from N(0, I) (no encoder of expert windows)."""
+
+
+class Nets(nn.Module):
+    """All learner networks of one model, sharing the normalizers.
+
+    Every model has policy, value, discriminator and window encoder (so checkpoints share one
+    layout); ``model`` adds infogail's posterior (the encoder's architecture) or cvae-bc's GRU
+    trajectory encoder. :meth:`used_modules` names what the model actually trains and uses.
+    """
+
+    def __init__(self, dims: Dims, *, obs_mean, obs_std, act_mean, act_std, log_std_init: float,
+                 log_std_min: float, disc_kind: str, vail_dim: int, model: str = "ours",
+                 gru_hidden: int = 128) -> None:
+        super().__init__()
+        self.dims = dims
+        self.model = model
         obs_norm = Normalizer(obs_mean, obs_std)
         act_norm = Normalizer(act_mean, act_std)
         self.policy = Policy(dims, obs_norm, act_norm, log_std_init=log_std_init, log_std_min=log_std_min)
         self.value = ValueNet(dims, obs_norm)
         self.disc = Discriminator(dims, obs_norm, act_norm, kind=disc_kind, bottleneck=vail_dim)
         self.encoder = Encoder(dims, obs_norm, act_norm)
+        if model == "infogail":
+            self.posterior = Encoder(dims, obs_norm, act_norm)
+        if model == "cvae-bc":
+            self.traj_encoder = TrajectoryEncoder(dims, obs_norm, act_norm, gru_hidden)
+
+    @property
+    def latent_from_prior(self) -> bool:
+        return self.model in PRIOR_LATENT_MODELS
+
+    def used_modules(self) -> dict[str, nn.Module]:
+        """The networks this model trains (what its model size counts)."""
+        m = self.model
+        out: dict[str, nn.Module] = {"policy": self.policy}
+        if m in ("ours", "ours-no-sia", "gail", "infogail"):
+            out.update(value=self.value, disc=self.disc)
+        if m in ("ours", "ours-no-sia"):
+            out["encoder"] = self.encoder
+        if m == "infogail":
+            out["posterior"] = self.posterior
+        if m == "cvae-bc":
+            out["traj_encoder"] = self.traj_encoder
+        return out
 
     def actor_weights(self) -> dict[str, np.ndarray]:
-        """What an actor needs to act: policy and encoder, as float32 numpy arrays."""
+        """What an actor needs to act: policy and encoder, as float32 numpy arrays. For models
+        with z from the prior a ``latent.prior`` flag makes the actor's encoder give mu = 0,
+        logvar = 0, so z = mu + sigma * eps = eps ~ N(0, I)."""
         out = {}
         for prefix, mod in (("policy", self.policy), ("encoder", self.encoder)):
             for k, v in mod.state_dict().items():
                 out[f"{prefix}.{k}"] = v.detach().cpu().numpy().astype(np.float32, copy=True)
         out["policy.log_std"] = self.policy.clamped_log_std().detach().cpu().numpy().astype(np.float32)
+        if self.latent_from_prior:
+            out["latent.prior"] = np.ones(1, dtype=np.float32)
         return out
 
 

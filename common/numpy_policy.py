@@ -32,6 +32,9 @@ class NumpyActorModel:
 
     def encode(self, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = windows.shape[0]
+        if "latent.prior" in self.w:     # z comes from N(0, I): mu = 0, logvar = 0
+            z = np.zeros((n, self.latent_dim), dtype=np.float32)
+            return z, z.copy()
         w = windows.reshape(n, self.window, self.obs_dim + self.act_dim)
         obs = (w[..., : self.obs_dim] - self.obs_mean) / self.obs_std
         act = (w[..., self.obs_dim:] - self.act_mean) / self.act_std

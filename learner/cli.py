@@ -47,12 +47,16 @@ def cmd_train(args) -> int:
         cfg = TrainConfig.load(args.config, args.set, env=args.env, iterations=args.iterations,
                                seed=args.seed, runtime=args.runtime, actors=args.actors,
                                metrics_port=args.metrics_port, mode=args.mode,
-                               motion_manifold=False if args.no_manifold else None)
+                               motion_manifold=False if args.no_manifold else None, model=args.model)
         if args.no_manifold and cfg.env != "motion":
             raise UserError(f"--no-manifold applies to --env motion, not {cfg.env!r}")
         suffix = "-no-manifold" if cfg.env == "motion" and not cfg.motion_manifold else ""
-        run_dir = Path(args.out) if args.out else Path("runs") / f"{Path(cfg.env).stem}{suffix}-seed{cfg.seed}"
-    if cfg.runtime == "ray":
+        model = "" if cfg.model == "ours" else f"-{cfg.model}"
+        run_dir = Path(args.out) if args.out else Path("runs") / f"{Path(cfg.env).stem}{suffix}{model}-seed{cfg.seed}"
+    if cfg.model in ("bc", "cvae-bc"):      # behaviour cloning trains in the learner, without actors
+        from learner.bc import train_bc
+        train_bc(cfg, run_dir, resume=bool(args.resume))
+    elif cfg.runtime == "ray":
         from learner.service import train_ray
         train_ray(cfg, run_dir, resume=bool(args.resume), address=args.address)
     else:
@@ -134,6 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="config keys (--set key=value or in FILE.toml):\n" + describe_keys())
     t.add_argument("--config", metavar="FILE.toml", help="TOML file with config keys")
     t.add_argument("--env", help="circle | traffic | motion | PATH.npz (default: circle)")
+    t.add_argument("--model", choices=("ours", "ours-no-sia", "gail", "infogail", "bc", "cvae-bc"),
+                   help="model to train (default: ours); see the config key 'model'")
     t.add_argument("--no-manifold", action="store_true",
                    help="motion: imitate directly on the 63-dim poses (ablation; same as --set motion_manifold=false)")
     t.add_argument("--out", metavar="RUN_DIR", help="run directory (default: runs/<env>-seed<seed>)")

@@ -99,6 +99,48 @@ def encode_windows(nets: Nets, arrays: ExpertArrays, idx: np.ndarray) -> tuple[n
     return mu.numpy(), logvar.numpy()
 
 
+@torch.no_grad()
+def model_size_mb(nets: Nets) -> float:
+    """Parameters of the networks the model trains (see Nets.used_modules), in MB (10^6 bytes,
+    float32 as saved)."""
+    seen, total = set(), 0
+    for mod in nets.used_modules().values():
+        for p in mod.parameters():
+            if id(p) not in seen:
+                seen.add(id(p))
+                total += p.numel() * p.element_size()
+    return total / 1e6
+
+
+@torch.no_grad()
+def posterior_codes(nets: Nets, arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(mu, logvar) of q(z | data) for trajectories ``traj`` of ``arrays``: a random window of each
+    through the window encoder (ours, ours-no-sia) or infogail's posterior, the whole trajectory
+    through cvae-bc's GRU encoder; None for models without an encoder (bc, gail)."""
+    model = nets.model
+    if model in ("ours", "ours-no-sia", "infogail"):
+        feats = torch.from_numpy(arrays.window_features(_window_choice(arrays, traj, rng)))
+        net = nets.posterior if model == "infogail" else nets.encoder
+        mu, logvar = net(feats)
+        return mu.numpy(), logvar.numpy()
+    if model == "cvae-bc":
+        mus, lvs = [], []
+        for c0 in range(0, len(traj), 256):
+            ids = np.asarray(traj[c0:c0 + 256])
+            lens = arrays.step_offsets[ids + 1] - arrays.step_offsets[ids]
+            L = int(lens.max())
+            rows = arrays.step_offsets[ids][:, None] + np.minimum(np.arange(L)[None, :], lens[:, None] - 1)
+            mask = (np.arange(L)[None, :] < lens[:, None])[..., None]
+            obs = torch.from_numpy(np.where(mask, arrays.states[rows], 0.0).astype(np.float32))
+            act = torch.from_numpy(np.where(mask, arrays.actions[rows], 0.0).astype(np.float32))
+            mu, lv = nets.traj_encoder(obs, act, torch.from_numpy(lens))
+            mus.append(mu.numpy())
+            lvs.append(lv.numpy())
+        return np.concatenate(mus), np.concatenate(lvs)
+    return None
+
+
 def _window_choice(arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     nwin = np.diff(arrays.window_offsets)[traj]
     return arrays.window_offsets[traj] + (rng.random(len(traj)) * nwin).astype(np.int64)
@@ -130,19 +172,22 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
 
     name = run.checkpoint.name if run.checkpoint is not None else "current weights"
     log(f"evaluating {name} (iteration {run.iteration}) on {n_gt} held-out trajectories x {K} samples")
-    # R-MSE ------------------------------------------------------------------------------------
-    acc_r = metrics.MinMseAccumulator(gts)
-    for c0 in range(0, n_gt, per_chunk):
-        ids = np.arange(c0, min(n_gt, c0 + per_chunk))
-        traj = np.repeat(ids, K)
-        mu, logvar = encode_windows(nets, arrays, _window_choice(arrays, traj, rng))
-        z = mu + np.exp(0.5 * logvar) * rng.standard_normal(mu.shape)
-        steps = max(len(gts[i]) for i in ids) - 1
-        pos = rollout_positions(nets, spec, z, starts[traj], steps, deterministic=det, rng=rng)
-        pos = metrics.normalize(pos, low, high)
-        for j, i in enumerate(ids):
-            acc_r.update(np.full(K, i), pos[j * K:(j + 1) * K])
-    r_mse = acc_r.mean()
+    # R-MSE (models with an encoder) ------------------------------------------------------------
+    has_encoder = posterior_codes(nets, arrays, np.zeros(1, dtype=np.int64), rng) is not None
+    r_mse = None
+    if has_encoder:
+        acc_r = metrics.MinMseAccumulator(gts)
+        for c0 in range(0, n_gt, per_chunk):
+            ids = np.arange(c0, min(n_gt, c0 + per_chunk))
+            traj = np.repeat(ids, K)
+            mu, logvar = posterior_codes(nets, arrays, traj, rng)
+            z = mu + np.exp(0.5 * logvar) * rng.standard_normal(mu.shape)
+            steps = max(len(gts[i]) for i in ids) - 1
+            pos = rollout_positions(nets, spec, z, starts[traj], steps, deterministic=det, rng=rng)
+            pos = metrics.normalize(pos, low, high)
+            for j, i in enumerate(ids):
+                acc_r.update(np.full(K, i), pos[j * K:(j + 1) * K])
+        r_mse = acc_r.mean()
     # S-MSE and mode coverage -------------------------------------------------------------------
     z_prior = rng.standard_normal((K, latent))
     acc_s = metrics.MinMseAccumulator(gts)
@@ -164,12 +209,15 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
         "checkpoint": str(run.checkpoint) if run.checkpoint is not None else None,
         "iteration": run.iteration, "env": cfg.env,
         "heldout_trajectories": n_gt, "samples": K, "deterministic_policy": det,
-        "r_mse": r_mse, "s_mse": s_mse, "r_mse_x1e3": r_mse * 1e3, "s_mse_x1e3": s_mse * 1e3,
+        "model": cfg.model,
+        "r_mse": r_mse, "s_mse": s_mse, "r_mse_x1e3": None if r_mse is None else r_mse * 1e3,
+        "s_mse_x1e3": s_mse * 1e3, "model_size_mb": model_size_mb(nets),
     }
-    # latent codes of held-out windows -------------------------------------------------------------
-    per_traj = 8
+    # latent codes of held-out windows (trajectories for cvae-bc) ------------------------------------
+    per_traj = 1 if cfg.model == "cvae-bc" else 8
     wtraj = np.repeat(np.arange(n_gt), per_traj)
-    means, _ = encode_windows(nets, arrays, _window_choice(arrays, wtraj, rng))
+    codes = posterior_codes(nets, arrays, wtraj, rng)
+    means = None if codes is None else codes[0]
     wmodes = held.modes[wtraj] if held.modes is not None else None
     if held.modes is not None:
         names = list(held.mode_names or [str(m) for m in range(int(held.modes.max()) + 1)])
@@ -177,13 +225,14 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
         cov = metrics.mode_coverage(sample_modes, len(names))
         result["mode_coverage"] = {names[m]: cov[m] for m in range(len(names))}
         result["min_mode_share"] = min(cov)
-        result["silhouette"] = metrics.silhouette(means, wmodes) if len(np.unique(wmodes)) > 1 else None
+        result["silhouette"] = (metrics.silhouette(means, wmodes)
+                                if means is not None and len(np.unique(wmodes)) > 1 else None)
     else:
         names = None
         result["mode_coverage"] = None
         result["silhouette"] = None
 
-    if task.motion is not None and held.modes is not None and len(np.unique(held.modes)) == 2:
+    if task.motion is not None and means is not None and held.modes is not None and len(np.unique(held.modes)) == 2:
         result["interpolation"] = motion_interpolation(run, means, wmodes, starts, held.modes, rng)
 
     if figures_dir is not None:
@@ -228,7 +277,9 @@ def _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, ou
         pick = np.concatenate([np.flatnonzero(held.modes == m)[:3] for m in np.unique(held.modes)])
     else:
         pick = np.arange(min(9, len(gts)))
-    mu, _ = encode_windows(nets, arrays, _window_choice(arrays, pick, rng))
+    codes = posterior_codes(nets, arrays, pick, rng)
+    # without an encoder (bc, gail) there is nothing to reconstruct from: a fixed set of prior codes
+    mu = codes[0] if codes is not None else np.random.default_rng(12345).standard_normal((len(pick), cfg.latent_dim))
     steps = max(len(held.positions[i]) for i in pick) - 1
     rec = rollout_positions(nets, spec, mu, starts[pick], steps, deterministic=det, rng=rng)
     paths = []
@@ -239,11 +290,14 @@ def _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, ou
                                  f"{env_name}: reconstructions (iteration {run.iteration})")
     paths.append(str(p))
     # Fig. 6: latent space
-    p = out / "fig6_latent.png"
-    figures.plot_latent(p, means, wmodes, names, f"{env_name}: encoder means of held-out windows")
-    paths.append(str(p))
+    if means is not None:
+        p = out / "fig6_latent.png"
+        figures.plot_latent(p, means, wmodes, names, f"{env_name}: encoder means of held-out data")
+        paths.append(str(p))
     # Fig. 7: interpolation between two codes
-    if held.modes is not None and len(np.unique(wmodes)) >= 2:
+    if means is None:
+        z1, z2 = -np.ones(cfg.latent_dim), np.ones(cfg.latent_dim)
+    elif held.modes is not None and len(np.unique(wmodes)) >= 2:
         ms = np.unique(wmodes)
         z1, z2 = means[wmodes == ms[0]].mean(0), means[wmodes == ms[1]].mean(0)
     else:

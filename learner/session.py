@@ -35,6 +35,12 @@ def _atomic_write(path: Path, text: str) -> None:
 
 def progress_line(it: int, total: int, m: dict, sps: float) -> str:
     nan = float("nan")
+    if "loss/bc_nll" in m:      # behaviour cloning: no rollouts, no discriminator
+        parts = [f"it {it:>5}/{total}", f"{1.0 / max(m.get('time/iteration_s', 1.0), 1e-9):>7,.0f} steps/s",
+                 f"bc nll {m['loss/bc_nll']:+.3f}"]
+        if "loss/cvae_kl" in m:
+            parts.append(f"kl {m['loss/cvae_kl']:.3f}")
+        return " | ".join(parts)
     parts = [f"it {it:>5}/{total}", f"{sps:>7,.0f} steps/s",
              f"reward {m.get('reward/mean', nan):.3f}",
              f"D acc e/p {m.get('disc/acc_expert', nan):.2f}/{m.get('disc/acc_policy', nan):.2f}",
@@ -102,6 +108,11 @@ class TrainingSession:
             f"{cfg.actors} actors x {cfg.envs_per_actor} envs x {cfg.horizon} steps; runtime {runtime}")
         return s
 
+    @property
+    def total_iterations(self) -> int:
+        """Iterations of the run: PPO iterations, or gradient steps for bc / cvae-bc."""
+        return self.cfg.bc_iterations if self.cfg.model in ("bc", "cvae-bc") else self.cfg.iterations
+
     def _trim_metrics_log(self, upto: int) -> None:
         """Drop log lines of iterations after the checkpoint we resume from (they will be redone)."""
         path = self.run_dir / "metrics.jsonl"
@@ -124,9 +135,10 @@ class TrainingSession:
                         "time/wall_s": time.perf_counter() - self._t_start})
         self._mlog.write(json.dumps(metrics) + "\n")
         cfg = self.cfg
-        if it % cfg.log_every == 0 or it == cfg.iterations or it == self.start_iteration + 1:
+        total = self.total_iterations
+        if it % cfg.log_every == 0 or it == total or it == self.start_iteration + 1:
             self._mlog.flush()
-            self.log(progress_line(it, cfg.iterations, metrics, metrics["throughput/steps_per_s"]))
+            self.log(progress_line(it, total, metrics, metrics["throughput/steps_per_s"]))
         return metrics
 
     def maybe_evaluate(self, it: int, metrics: dict) -> None:
@@ -141,12 +153,15 @@ class TrainingSession:
                                trajectories=cfg.eval_quick, samples=cfg.eval_quick, seed=it, log=lambda m: None)
         finally:
             self.learner.nets.train()
-        metrics["eval/r_mse"], metrics["eval/s_mse"] = res["r_mse"], res["s_mse"]
+        if res["r_mse"] is not None:
+            metrics["eval/r_mse"] = res["r_mse"]
+        metrics["eval/s_mse"] = res["s_mse"]
         if res.get("min_mode_share") is not None:
             metrics["eval/min_mode_share"] = res["min_mode_share"]
         if res.get("silhouette") is not None:
             metrics["eval/silhouette"] = res["silhouette"]
-        self.log(f"eval at iteration {it}: r_mse {res['r_mse']:.3e}  s_mse {res['s_mse']:.3e}")
+        r = "n/a (no encoder)" if res["r_mse"] is None else f"{res['r_mse']:.3e}"
+        self.log(f"eval at iteration {it}: r_mse {r}  s_mse {res['s_mse']:.3e}")
 
     def checkpoint(self, iteration: int) -> Path:
         self._mlog.flush()
