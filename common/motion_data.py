@@ -7,14 +7,13 @@ A clip is a (T, 63) float64 array of poses (see :mod:`common.pose`) at a known f
 from __future__ import annotations
 
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from common.atomic import atomic_write_text
 from common.pose import (END_SITES, JOINT_NAMES, NUM_JOINTS, OFFSETS, PARENTS, PELVIS_HEIGHT, POSE_DIM,
                          ROOT_NAME, as_poses, axis_angle_to_matrix, clip_to_limits, euler_to_matrix,
                          local_rotations, matrix_to_axis_angle, matrix_to_euler_zxy, resample_poses)
@@ -391,17 +390,7 @@ def write_bvh(path, poses: np.ndarray, *, fps: float, scale: float = 100.0) -> P
         row = np.concatenate([root, eul[t, order].reshape(-1)])
         lines.append(" ".join(f"{v:.6f}" for v in row))
     text = "\n".join(lines) + "\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, text)
     return path
 
 

@@ -117,6 +117,21 @@ def cmd_generate(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from learner.reproduce import reproduce
+    out = Path(args.out) if args.out else Path("runs") / f"reproduce-{Path(args.env).stem}"
+    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
+    try:
+        res = reproduce(env=args.env, seeds=args.seeds, out=out, sets=args.set, runtime=args.runtime,
+                        address=args.address, models=models, eval_samples=args.eval_samples)
+    except KeyboardInterrupt:
+        print(f"reproduce interrupted; rerun the same command to continue ({out})", file=sys.stderr)
+        return 130
+    print((out / "tables.md").read_text())
+    print(json.dumps({"results": str(out / "results.json"), "figures": res.get("figures", [])}, indent=2))
+    return 0
+
+
 def cmd_demos(args) -> int:
     from common.demos import generate_experts, save_demos
     if args.env not in ("circle", "traffic"):
@@ -184,6 +199,19 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--iterations", type=int, default=12, help="iterations per end-to-end run (first 2 are warm-up)")
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     b.set_defaults(func=lambda a: __import__("learner.bench", fromlist=["main_bench"]).main_bench(a))
+
+    r = sub.add_parser("reproduce", help="train and evaluate every model of the paper's comparison; tables")
+    r.add_argument("--env", default="circle", help="circle | traffic | motion | PATH.npz")
+    r.add_argument("--seeds", type=int, default=3, help="seeds per model (0 .. N-1)")
+    r.add_argument("--out", help="output directory (default: runs/reproduce-<env>)")
+    r.add_argument("--models", default=",".join(("bc", "cvae-bc", "gail", "infogail", "ours-no-sia", "ours")),
+                   help="comma-separated subset of the models")
+    r.add_argument("--runtime", choices=("ray", "inline"), help="runtime of the GAIL-family models (default: ray)")
+    r.add_argument("--address", help="Ray cluster address (default: start a local one)")
+    r.add_argument("--eval-samples", type=int, help="samples per held-out trajectory (default: eval_samples)")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config for every model, e.g. iterations=500 or bc_iterations=20000")
+    r.set_defaults(func=cmd_reproduce)
 
     d = sub.add_parser("demos", help="write a built-in task's expert demonstrations to .npz")
     d.add_argument("--env", default="circle")

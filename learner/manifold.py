@@ -15,8 +15,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from common.atomic import atomic_write_bytes
 from common.pose import POSE_DIM
 
 MANIFOLD_FILE = "manifold.pt"
@@ -150,17 +149,7 @@ def save_manifold(path: Path, model: MotionVAE, key: str, info: dict) -> None:
     buf = io.BytesIO()
     torch.save({"format": _FORMAT, "key": key, "latent": model.latent, "hidden": model.enc[0].out_features,
                 "state": model.state_dict(), "info": json.dumps(info)}, buf)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(buf.getvalue())
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def load_manifold(path: Path, key: str) -> MotionVAE:

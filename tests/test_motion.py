@@ -259,7 +259,7 @@ def test_vae_loss_matches_naive_computation():
         mse = sum(float(((rec[i] - tgt[i]) ** 2).sum()) for i in range(6)) / 6
         kl = sum(float(0.5 * (mu[i] ** 2 + lv[i].exp() - 1 - lv[i]).sum()) for i in range(6)) / 6
     assert abs(st["mse"] - mse) < 1e-4 and abs(st["kl"] - kl) < 1e-5
-    assert abs(float(loss) - (mse + 0.3 * kl)) < 1e-4
+    assert abs(float(loss.detach()) - (mse + 0.3 * kl)) < 1e-4
 
 
 def test_manifold_reconstructs_heldout_frames_and_saves(tmp_path):

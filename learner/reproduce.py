@@ -1,0 +1,205 @@
+"""``mmgail reproduce``: train every model of the paper's comparison on one task, evaluate them all
+with the same code, and write ``results.json``, ``tables.md`` (Table 1: R-MSE of the models with
+an encoder; Table 2: S-MSE and model size of all models) and side-by-side Fig. 5 / Fig. 7 panels.
+
+Every model gets the same config except ``model`` and ``seed``. A model/seed whose ``eval.json``
+exists is not trained again; one with checkpoints but no evaluation resumes from its latest
+checkpoint; so an interrupted reproduce picks up where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from common.atomic import atomic_write_text
+from common.config import ConfigError, TrainConfig
+
+MODELS = ("bc", "cvae-bc", "gail", "infogail", "ours-no-sia", "ours")
+ENCODER_MODELS = ("cvae-bc", "infogail", "ours-no-sia", "ours")
+LABELS = {"bc": "BC", "cvae-bc": "cVAE-BC", "gail": "GAIL", "infogail": "InfoGAIL",
+          "ours-no-sia": "Ours w/o L_sia", "ours": "Ours"}
+# the paper's Tables 1 and 2 (x 1e-3); model sizes in MB
+PAPER_R_MSE = {
+    "circle": {"cvae-bc": 54.252, "infogail": 2.628, "ours-no-sia": 67.075, "ours": 0.156},
+    "traffic": {"cvae-bc": 48.814, "infogail": 0.109, "ours-no-sia": 1.102, "ours": 0.040},
+    "motion": {"cvae-bc": 8.858, "infogail": 7.952, "ours-no-sia": 7.245, "ours": 5.481},
+}
+PAPER_S_MSE = {
+    "circle": {"bc": 41.856, "cvae-bc": 29.532, "gail": 22.142, "infogail": 0.699, "ours-no-sia": 66.970,
+               "ours": 0.076},
+    "traffic": {"bc": 0.243, "cvae-bc": 8.907, "gail": 0.544, "infogail": 0.077, "ours-no-sia": 2.679,
+                "ours": 0.046},
+    "motion": {"bc": 12.238, "cvae-bc": 9.429, "gail": 8.522, "infogail": 7.823, "ours-no-sia": 8.915,
+               "ours": 7.354},
+}
+PAPER_SIZE_MB = {"bc": 0.070, "cvae-bc": 1.625, "gail": 0.209, "infogail": 0.280, "ours-no-sia": 0.282,
+                 "ours": 0.282}
+
+
+def _trained_to(run_dir: Path) -> int:
+    ck = run_dir / "checkpoints"
+    if not ck.is_dir():
+        return 0
+    its = [int(p.stem.split("_")[1]) for p in ck.glob("ckpt_*.pt") if p.stem.split("_")[1].isdigit()]
+    return max(its, default=0)
+
+
+def run_one(cfg: TrainConfig, run_dir: Path, *, address: str | None, eval_samples: int | None,
+            log: Callable[[str], None]) -> dict:
+    """Train (or resume, or skip) one model/seed and evaluate it; returns its eval dict."""
+    done_file = run_dir / "eval.json"
+    saved_cfg = run_dir / "config.toml"
+    if saved_cfg.is_file():
+        old = TrainConfig.load(saved_cfg)
+        if old != cfg:
+            diff = [k for k, v in cfg.to_dict().items() if old.to_dict().get(k) != v]
+            raise ConfigError(f"{run_dir} holds a run with other settings ({', '.join(diff)}); "
+                              "use another --out or remove it")
+    if done_file.is_file():
+        log(f"[{cfg.model} seed {cfg.seed}] already evaluated ({done_file}); not retrained")
+        return json.loads(done_file.read_text())
+    total = cfg.bc_iterations if cfg.model in ("bc", "cvae-bc") else cfg.iterations
+    have = _trained_to(run_dir)
+    t0 = time.perf_counter()
+    if have < total:
+        resume = have > 0
+        log(f"[{cfg.model} seed {cfg.seed}] {'resuming at ' + str(have) if resume else 'training'} "
+            f"-> {total} {'steps' if cfg.model in ('bc', 'cvae-bc') else 'iterations'} in {run_dir}")
+        if cfg.model in ("bc", "cvae-bc"):
+            from learner.bc import train_bc
+            train_bc(cfg, run_dir, resume=resume, log=log)
+        elif cfg.runtime == "ray":
+            from learner.service import train_ray
+            train_ray(cfg, run_dir, resume=resume, address=address, log=log)
+        else:
+            from learner.inline import train_inline
+            train_inline(cfg, run_dir, resume=resume, log=log)
+        if _trained_to(run_dir) < total:
+            raise KeyboardInterrupt   # stopped by a signal: leave the rest for the next run
+    from learner.evaluate import evaluate_run, load_run
+    log(f"[{cfg.model} seed {cfg.seed}] evaluating")
+    res = evaluate_run(load_run(run_dir), samples=eval_samples, figures_dir=run_dir, log=log)
+    res["train_seconds"] = time.perf_counter() - t0
+    atomic_write_text(done_file, json.dumps(res, indent=2) + "\n")
+    return res
+
+
+def _mean_sd(values: list) -> tuple[float | None, float | None]:
+    v = [x for x in values if x is not None and math.isfinite(x)]
+    if not v:
+        return None, None
+    return float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
+
+
+def summarize(env: str, runs: dict[str, list[dict]]) -> dict:
+    summary = {}
+    for model, rs in runs.items():
+        r, rsd = _mean_sd([x.get("r_mse_x1e3") for x in rs])
+        s, ssd = _mean_sd([x.get("s_mse_x1e3") for x in rs])
+        cov, covsd = _mean_sd([x.get("min_mode_share") for x in rs])
+        sil, silsd = _mean_sd([x.get("silhouette") for x in rs])
+        summary[model] = {"seeds": len(rs), "r_mse_x1e3": r, "r_mse_x1e3_sd": rsd, "s_mse_x1e3": s,
+                          "s_mse_x1e3_sd": ssd, "min_mode_share": cov, "min_mode_share_sd": covsd,
+                          "silhouette": sil, "silhouette_sd": silsd,
+                          "model_size_mb": rs[0].get("model_size_mb") if rs else None,
+                          "paper_r_mse_x1e3": PAPER_R_MSE.get(env, {}).get(model),
+                          "paper_s_mse_x1e3": PAPER_S_MSE.get(env, {}).get(model),
+                          "paper_model_size_mb": PAPER_SIZE_MB.get(model)}
+    return summary
+
+
+def _fmt(m: float | None, sd: float | None, digits: int = 3) -> str:
+    if m is None:
+        return "-"
+    return f"{m:.{digits}f} ± {sd:.{digits}f}" if sd is not None else f"{m:.{digits}f}"
+
+
+def _paper(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def markdown_tables(results: dict) -> str:
+    """Table 1 (R-MSE, models with an encoder) and Table 2 (S-MSE, mode coverage, model size) of
+    one task, measured mean ± sample standard deviation over seeds, beside the paper's values."""
+    env, summ = results["env"], results["summary"]
+    n = results.get("seeds")
+    lines = [f"### {env}: Table 1, R-MSE (x1e-3), mean ± sd over {n} seed(s)", "",
+             "| Model | measured | paper |", "|---|---|---|"]
+    for m in ENCODER_MODELS:
+        if m in summ:
+            lines.append(f"| {LABELS[m]} | {_fmt(summ[m]['r_mse_x1e3'], summ[m]['r_mse_x1e3_sd'])} | "
+                         f"{_paper(summ[m]['paper_r_mse_x1e3'])} |")
+    lines += ["", f"### {env}: Table 2, S-MSE (x1e-3), mode coverage and model size", "",
+              "| Model | S-MSE measured | S-MSE paper | smallest mode share | model size (MB) | paper size (MB) |",
+              "|---|---|---|---|---|---|"]
+    for m in MODELS:
+        if m in summ:
+            s = summ[m]
+            size = "-" if s["model_size_mb"] is None else f"{s['model_size_mb']:.3f}"
+            lines.append(f"| {LABELS[m]} | {_fmt(s['s_mse_x1e3'], s['s_mse_x1e3_sd'])} | "
+                         f"{_paper(s['paper_s_mse_x1e3'])} | {_fmt(s['min_mode_share'], s['min_mode_share_sd'], 2)} | "
+                         f"{size} | {_paper(s['paper_model_size_mb'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def panels(out_png: Path, run_dirs: dict[str, Path], figure: str, title: str) -> Path | None:
+    """Put each model's ``figure`` PNG (seed 0) side by side in one image."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from learner import figures
+    items = [(m, d / figure) for m, d in run_dirs.items() if (d / figure).is_file()]
+    if not items:
+        return None
+    fig, axes = plt.subplots(1, len(items), figsize=(4.2 * len(items), 4.0), squeeze=False)
+    for ax, (m, p) in zip(axes[0], items):
+        ax.imshow(plt.imread(p))
+        ax.set_title(LABELS.get(m, m))
+        ax.axis("off")
+    fig.suptitle(title)
+    fig.tight_layout()
+    figures._save(fig, out_png)
+    return out_png
+
+
+def reproduce(*, env: str, seeds: int, out: Path, sets: list[str], runtime: str | None,
+              address: str | None, models: tuple[str, ...] = MODELS, eval_samples: int | None = None,
+              log: Callable[[str], None] = print) -> dict:
+    if seeds < 1:
+        raise ConfigError(f"--seeds {seeds}: must be >= 1")
+    unknown = [m for m in models if m not in MODELS]
+    if unknown:
+        raise ConfigError(f"--models: unknown {', '.join(unknown)}; choose from {', '.join(MODELS)}")
+    out.mkdir(parents=True, exist_ok=True)
+    runs: dict[str, list[dict]] = {}
+    seed0_dirs: dict[str, Path] = {}
+    jobs = [(m, k) for m in models for k in range(seeds)]
+    t0 = time.perf_counter()
+    for j, (model, seed) in enumerate(jobs):
+        cfg = TrainConfig.load(None, sets, env=env, model=model, seed=seed, runtime=runtime)
+        run_dir = out / f"{model}-seed{seed}"
+        log(f"== reproduce {env}: {j + 1}/{len(jobs)} {LABELS[model]} seed {seed} "
+            f"[{time.perf_counter() - t0:.0f} s elapsed]")
+        res = run_one(cfg, run_dir, address=address, eval_samples=eval_samples, log=log)
+        runs.setdefault(model, []).append(res)
+        if seed == 0:
+            seed0_dirs[model] = run_dir
+    results = {"env": env, "seeds": seeds, "settings": sets, "models": list(models),
+               "runs": {m: [{k: r.get(k) for k in ("iteration", "r_mse_x1e3", "s_mse_x1e3", "model_size_mb",
+                                                    "mode_coverage", "min_mode_share", "silhouette",
+                                                    "train_seconds", "checkpoint")} for r in rs]
+                        for m, rs in runs.items()},
+               "summary": summarize(env, runs)}
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
+    atomic_write_text(out / "tables.md", markdown_tables(results))
+    figs = [panels(out / "fig5_panels.png", seed0_dirs, "fig5_reconstruction.png", f"{env}: reconstructions"),
+            panels(out / "fig7_panels.png", seed0_dirs, "fig7_interpolation.png", f"{env}: interpolation")]
+    results["figures"] = [str(f) for f in figs if f is not None]
+    log(f"reproduce {env}: results in {out / 'results.json'}, tables in {out / 'tables.md'}")
+    return results

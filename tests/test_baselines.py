@@ -1,0 +1,204 @@
+"""The paper's baselines (bc, cvae-bc, gail, infogail, ours-no-sia) and ``mmgail reproduce``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from actors.worker import RolloutWorker
+from common.config import TrainConfig
+from learner.sampler import build_expert_arrays
+from learner.task import load_task
+from learner.update import Learner, policy_windows
+
+SMALL = dict(env="traffic", demos_per_mode=16, actors=2, horizon=64, minibatch=32, disc_minibatch=64,
+             eval_trajectories=6, eval_samples=6, metrics_port=-1)
+
+
+def _setup(model: str, **over):
+    cfg = TrainConfig(**{**SMALL, "model": model, **over})
+    task = load_task(cfg)
+    expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
+    return cfg, task, expert, Learner(cfg, task.spec, expert)
+
+
+def _batch(cfg, task, expert, learner):
+    w = RolloutWorker(spec=task.spec, expert=expert, num_envs=cfg.actors * cfg.envs_per_actor,
+                      latent_dim=cfg.latent_dim, actor_index=0, seed=0)
+    w.set_weights(learner.actor_weights(), learner.version)
+    return w, w.rollout_split(cfg.horizon, cfg.actors)
+
+
+def test_policy_windows_against_a_naive_loop():
+    rng = np.random.default_rng(0)
+    T, B, od, ad, w = 7, 3, 2, 1, 3
+    obs = rng.normal(size=(T, B, od)).astype(np.float32)
+    act = rng.normal(size=(T, B, ad)).astype(np.float32)
+    dones = np.zeros((T, B), bool)
+    dones[2, 0] = dones[4, 1] = dones[5, 1] = True
+    got = policy_windows(obs, act, dones, w).reshape(T, B, w, od + ad)
+    for b in range(B):
+        start = 0
+        for t in range(T):
+            if t > 0 and dones[t - 1, b]:
+                start = t
+            for k in range(w):
+                src = max(t - (w - 1 - k), start)
+                np.testing.assert_array_equal(got[t, b, k], np.concatenate([obs[src, b], act[src, b]]))
+
+
+@pytest.mark.parametrize("model", ["gail", "infogail"])
+def test_prior_latent_models_act_with_z_equal_to_epsilon(model):
+    cfg, task, expert, learner = _setup(model)
+    w, rollouts = _batch(cfg, task, expert, learner)
+    assert "latent.prior" in learner.actor_weights()
+    np.testing.assert_array_equal(w._z, w._eps)
+    r = rollouts[0]
+    z = learner._latent(torch.zeros(r.eps.reshape(-1, cfg.latent_dim).shape[0], 1),
+                        torch.from_numpy(r.eps.reshape(-1, cfg.latent_dim)))
+    np.testing.assert_array_equal(z.numpy(), r.eps.reshape(-1, cfg.latent_dim))
+
+
+def test_ours_latent_comes_from_the_encoder():
+    cfg, task, expert, learner = _setup("ours")
+    w, _ = _batch(cfg, task, expert, learner)
+    assert "latent.prior" not in learner.actor_weights()
+    assert not np.allclose(w._z, w._eps)
+
+
+@pytest.mark.parametrize("model", ["gail", "infogail", "ours-no-sia"])
+def test_gail_family_updates_move_their_losses(model):
+    torch.set_num_threads(1)
+    cfg, task, expert, learner = _setup(model, disc_lr=1e-3, disc_epochs=4, lr=1e-3)
+    _, batch = _batch(cfg, task, expert, learner)
+    first = learner.update(batch)
+    for _ in range(5):
+        last = learner.update(batch)
+    # the discriminator learns to tell this fixed policy batch from the expert
+    assert last["disc/loss"] < first["disc/loss"] - 0.01, (first["disc/loss"], last["disc/loss"])
+    assert ("loss/contrastive" in last) is False
+    if model == "infogail":
+        assert "reward/info_mean" in last
+        assert last["loss/posterior_nll"] < first["loss/posterior_nll"]
+    if model == "ours-no-sia":
+        assert "loss/cvae_nll" in last
+    if model == "gail":
+        assert "loss/cvae_nll" not in last and "loss/posterior_nll" not in last
+
+
+def test_ours_has_the_contrastive_term():
+    cfg, task, expert, learner = _setup("ours")
+    _, batch = _batch(cfg, task, expert, learner)
+    m = learner.update(batch)
+    assert "loss/contrastive" in m and "loss/cvae_nll" in m
+
+
+@pytest.mark.parametrize("model, steps", [("bc", 150), ("cvae-bc", 25)])
+def test_bc_models_reduce_their_nll(model, steps):
+    torch.set_num_threads(1)
+    cfg, task, expert, learner = _setup(model, cvae_bc_trajectories=8)
+    first = np.mean([learner.bc_step()["loss/bc_nll"] for _ in range(3)])
+    for _ in range(steps):
+        last = learner.bc_step()
+    assert last["loss/bc_nll"] < first - 0.3, (first, last["loss/bc_nll"])
+    if model == "cvae-bc":
+        assert "loss/cvae_kl" in last
+    with pytest.raises(RuntimeError, match="not trained by behaviour cloning"):
+        _setup("gail")[3].bc_step()
+
+
+def test_model_sizes_count_the_models_networks():
+    from learner.evaluate import model_size_mb
+    sizes = {m: model_size_mb(_setup(m)[3].nets) for m in ("bc", "gail", "infogail", "ours", "cvae-bc")}
+    assert sizes["bc"] < sizes["gail"] < sizes["infogail"]
+    assert sizes["infogail"] == pytest.approx(sizes["ours"])     # posterior has the encoder's shape
+    assert sizes["cvae-bc"] > 4 * sizes["ours"]                  # the GRU encoder dominates
+    pol = _setup("bc")[3].nets.policy
+    assert sizes["bc"] == pytest.approx(sum(p.numel() * 4 for p in pol.parameters()) / 1e6)
+
+
+def test_evaluation_without_an_encoder_has_no_r_mse(tmp_path):
+    from learner.bc import train_bc
+    from learner.evaluate import evaluate_run, load_run
+    cfg = TrainConfig(**{**SMALL, "model": "bc", "bc_iterations": 5, "checkpoint_every": 5})
+    train_bc(cfg, tmp_path / "bc", log=lambda m: None)
+    res = evaluate_run(load_run(tmp_path / "bc"), log=lambda m: None)
+    assert res["r_mse"] is None and res["silhouette"] is None and res["s_mse"] > 0
+    assert res["model"] == "bc"
+
+
+# ---------------------------------------------------------------------------------------------
+# reproduce
+# ---------------------------------------------------------------------------------------------
+
+FIXED = {
+    "env": "circle", "seeds": 2, "summary": {
+        "bc": {"r_mse_x1e3": None, "r_mse_x1e3_sd": None, "s_mse_x1e3": 40.0, "s_mse_x1e3_sd": 2.5,
+               "min_mode_share": 0.1, "min_mode_share_sd": 0.05, "model_size_mb": 0.0739,
+               "paper_r_mse_x1e3": None, "paper_s_mse_x1e3": 41.856, "paper_model_size_mb": 0.07},
+        "ours": {"r_mse_x1e3": 0.5, "r_mse_x1e3_sd": 0.25, "s_mse_x1e3": 0.75, "s_mse_x1e3_sd": 0.125,
+                 "min_mode_share": 0.2, "min_mode_share_sd": 0.0, "model_size_mb": 0.3471,
+                 "paper_r_mse_x1e3": 0.156, "paper_s_mse_x1e3": 0.076, "paper_model_size_mb": 0.282},
+    }}
+
+
+def test_markdown_tables_from_fixed_results():
+    from learner.reproduce import markdown_tables
+    md = markdown_tables(FIXED).splitlines()
+    assert "### circle: Table 1, R-MSE (x1e-3), mean ± sd over 2 seed(s)" in md
+    assert "| Ours | 0.500 ± 0.250 | 0.156 |" in md
+    assert not any(line.startswith("| BC |") for line in md[:6])          # BC has no encoder: not in Table 1
+    assert "| BC | 40.000 ± 2.500 | 41.856 | 0.10 ± 0.05 | 0.074 | 0.070 |" in md
+    assert "| Ours | 0.750 ± 0.125 | 0.076 | 0.20 ± 0.00 | 0.347 | 0.282 |" in md
+
+
+def test_summarize_mean_and_sample_sd():
+    from learner.reproduce import summarize
+    runs = {"ours": [{"r_mse_x1e3": 1.0, "s_mse_x1e3": 2.0, "min_mode_share": 0.1, "silhouette": 0.9,
+                      "model_size_mb": 0.3},
+                     {"r_mse_x1e3": 3.0, "s_mse_x1e3": 4.0, "min_mode_share": 0.3, "silhouette": 0.7,
+                      "model_size_mb": 0.3}]}
+    s = summarize("circle", runs)["ours"]
+    assert s["r_mse_x1e3"] == 2.0 and s["r_mse_x1e3_sd"] == pytest.approx(np.sqrt(2.0))
+    assert s["paper_s_mse_x1e3"] == 0.076
+
+
+def test_reproduce_resumes_after_interruption(tmp_path, monkeypatch):
+    from learner import reproduce as rp
+    from learner.update import Learner as L
+    sets = [f"{k}={v}" for k, v in SMALL.items() if k != "env"] + ["bc_iterations=30", "checkpoint_every=5",
+                                                                   "log_every=1000"]
+    out = tmp_path / "rep"
+    real = L.bc_step
+    calls = {"n": 0}
+
+    def flaky(self):
+        calls["n"] += 1
+        if calls["n"] == 13:
+            raise KeyboardInterrupt
+        return real(self)
+
+    monkeypatch.setattr(L, "bc_step", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        rp.reproduce(env="traffic", seeds=1, out=out, sets=sets, runtime="inline", address=None,
+                     models=("bc",), log=lambda m: None)
+    assert rp._trained_to(out / "bc-seed0") == 12 and not (out / "bc-seed0" / "eval.json").exists()
+    monkeypatch.setattr(L, "bc_step", real)
+    logs: list[str] = []
+    res = rp.reproduce(env="traffic", seeds=1, out=out, sets=sets, runtime="inline", address=None,
+                       models=("bc",), log=logs.append)
+    assert any("resuming at 12" in line for line in logs)
+    its = [json.loads(x)["iteration"] for x in (out / "bc-seed0" / "metrics.jsonl").read_text().splitlines()]
+    assert its == list(range(1, 31))
+    assert (out / "results.json").is_file() and "Table 2" in (out / "tables.md").read_text()
+    assert res["summary"]["bc"]["s_mse_x1e3"] > 0
+    logs.clear()
+    rp.reproduce(env="traffic", seeds=1, out=out, sets=sets, runtime="inline", address=None, models=("bc",),
+                 log=logs.append)
+    assert any("not retrained" in line for line in logs)
+    with pytest.raises(Exception, match="other settings"):
+        rp.reproduce(env="traffic", seeds=1, out=out, sets=sets + ["bc_lr=0.01"], runtime="inline",
+                     address=None, models=("bc",), log=lambda m: None)
