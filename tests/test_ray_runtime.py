@@ -56,6 +56,17 @@ def test_short_run_with_8_actors(ray_cluster, tmp_path):
     assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == ["ckpt_00000002.pt", "ckpt_00000004.pt"]
 
 
+def test_motion_task_and_a_prior_latent_baseline_run_on_ray(ray_cluster, tmp_path):
+    """The motion task (custom spec with start points, 8-dim manifold) and gail (z from the prior,
+    flagged in the published weights) both go through the actors and the wire."""
+    from learner.service import train_ray
+    m = train_ray(tiny(env="motion", motion_clips_per_mode=6, motion_clip_frames=48, manifold_epochs=1,
+                       manifold_hidden=32, iterations=2), tmp_path / "motion", log=lambda s: None)
+    assert m["iteration"] == 2 and (tmp_path / "motion" / "manifold.pt").is_file()
+    g = train_ray(tiny(model="gail", iterations=2), tmp_path / "gail", log=lambda s: None)
+    assert g["iteration"] == 2 and "loss/cvae_nll" not in g
+
+
 def test_async_mode_runs_and_bounds_lag(ray_cluster, tmp_path):
     from learner.service import train_ray
     m = train_ray(tiny(mode="async", max_policy_lag=2, iterations=5), tmp_path / "r", log=lambda s: None)
