@@ -233,7 +233,8 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
         result["silhouette"] = None
 
     if task.motion is not None and means is not None and held.modes is not None and len(np.unique(held.modes)) == 2:
-        result["interpolation"] = motion_interpolation(run, means, wmodes, starts, held.modes, rng)
+        result["interpolation"] = motion_interpolation(run, means, wmodes, starts, held.modes, rng,
+                                                       figures_dir=figures_dir)
 
     if figures_dir is not None:
         result["figures"] = _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high,
@@ -242,7 +243,8 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
 
 
 def motion_interpolation(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, starts: np.ndarray,
-                         traj_modes: np.ndarray, rng: np.random.Generator, *, points: int = 7) -> dict:
+                         traj_modes: np.ndarray, rng: np.random.Generator, *, points: int = 7,
+                         figures_dir: Path | None = None) -> dict:
     """Walk -> run interpolation check: z_a = mean code of mode 0's held-out windows, z_b of mode
     1's; roll out from a start of mode 0 with (1 - alpha) z_a + alpha z_b for ``points`` alphas;
     decode; cadence (Hz) = dominant frequency of the decoded left-hip flexion. Reports whether
@@ -263,8 +265,27 @@ def motion_interpolation(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, 
         cad.append(cadence_hz(task.motion.to_poses(traj[:n]), task.motion.fps))
     d = np.diff([c if c is not None else np.nan for c in cad])
     mono = bool(np.all(d > 0) or np.all(d < 0)) if not np.any(np.isnan(d)) else False
-    return {"alpha": alpha.tolist(), "z": z.tolist(), "cadence_hz": cad, "frames": lens,
-            "monotonic": mono, "steps": steps}
+    out = {"alpha": alpha.tolist(), "z": z.tolist(), "cadence_hz": cad, "frames": lens,
+           "monotonic": mono, "steps": steps}
+    if figures_dir is not None:
+        from learner.motion_out import plot_manifold, plot_stick_strip
+        names = task.heldout.mode_names or ("mode 0", "mode 1")
+        clips = [task.motion.to_poses(traj[:n]) for traj, n in zip(pos, lens)]
+        labels = [f"a={a:.2f}" + (f" ({names[0]})" if a == 0 else f" ({names[1]})" if a == 1 else "")
+                  for a in alpha]
+        env_name = Path(cfg.env).stem
+        p8 = figures_dir / "fig8_motion_interpolation.png"
+        plot_stick_strip(p8, clips, labels, title=f"{env_name}: decoded motion, z from {names[0]} to {names[1]} "
+                         f"(cadence {cad[0]:.2f} -> {cad[-1]:.2f} Hz)")
+        out["figures"] = [str(p8)]
+        if task.motion.manifold is not None:
+            step = max(1, task.train.num_trajectories // 60)
+            p4 = figures_dir / "fig4c_manifold.png"
+            plot_manifold(p4, [t[:n] for t, n in zip(pos, lens)], labels, task.train.positions[::step],
+                          None if task.train.modes is None else task.train.modes[::step], task.train.mode_names,
+                          f"{env_name}: expert trajectories and the interpolation on the manifold (PCA)")
+            out["figures"].append(str(p4))
+    return out
 
 
 def _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, out: Path, rng) -> list[str]:
