@@ -19,6 +19,7 @@ file_mounts:
   "/opt/mmgail": "."
 setup_commands:
   - cd /opt/mmgail && MMGAIL_EXTRAS= bash deploy/install.sh
+  - /opt/mmgail/.venv/bin/pip install 'ray[default]'   # the dashboard / job server for `ray job submit`
   - echo 'export PATH=/opt/mmgail/.venv/bin:$PATH' >> ~/.bashrc
 head_start_ray_commands:
   - ray stop
