@@ -202,3 +202,41 @@ def test_reproduce_resumes_after_interruption(tmp_path, monkeypatch):
     with pytest.raises(Exception, match="other settings"):
         rp.reproduce(env="traffic", seeds=1, out=out, sets=sets + ["bc_lr=0.01"], runtime="inline",
                      address=None, models=("bc",), log=lambda m: None)
+
+
+def test_infogail_reward_is_gail_reward_plus_weighted_log_posterior():
+    from learner import losses
+    cfg, task, expert, learner = _setup("infogail", info_coef=0.3)
+    _, batch = _batch(cfg, task, expert, learner)
+    rs = sorted(batch, key=lambda r: r.actor)
+    cat = lambda k: np.concatenate([getattr(r, k) for r in rs], axis=1)  # noqa: E731
+    obs, act, eps, dones = cat("obs"), cat("actions"), cat("eps"), cat("dones")
+    T, B = dones.shape
+    eff = task.spec.effective_action(act.reshape(T * B, -1)).astype(np.float32)
+    o = torch.from_numpy(obs.reshape(T * B, -1))
+    z = torch.from_numpy(eps.reshape(T * B, -1))             # gail-family: z is epsilon itself
+    with torch.no_grad():
+        logits, _ = learner.nets.disc.logits_expert_is_high(o, torch.from_numpy(eff), torch.zeros_like(z),
+                                                            sample=False)
+        d_reward = losses.reward_from_logits(logits)
+        mu, logvar = learner.nets.posterior(torch.from_numpy(policy_windows(obs, eff.reshape(T, B, -1), dones,
+                                                                            cfg.window)))
+        logq = torch.distributions.Normal(mu, (0.5 * logvar).exp()).log_prob(z).sum(-1)
+    m = learner.update(batch)
+    assert m["reward/info_mean"] == pytest.approx(float(logq.mean()), rel=1e-5, abs=1e-5)
+    assert m["reward/mean"] == pytest.approx(float(d_reward.mean() + 0.3 * logq.mean()), rel=1e-5, abs=1e-5)
+
+
+def test_trajectory_encoder_ignores_padding():
+    cfg, task, expert, learner = _setup("cvae-bc")
+    traj = np.array([0, 5, 9])
+    obs, act, lens = learner.trajectory_batch(traj)
+    assert obs.shape[1] == int(lens.max()) and (obs[1, int(lens[1]):] == 0).all()
+    enc = learner.nets.traj_encoder
+    with torch.no_grad():
+        mu, lv = enc(obs, act, lens)
+        for i, t in enumerate(traj):
+            o1, a1, l1 = learner.trajectory_batch(np.array([t]))
+            m1, v1 = enc(o1, a1, l1)
+            torch.testing.assert_close(mu[i:i + 1], m1, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(lv[i:i + 1], v1, atol=1e-5, rtol=1e-5)
