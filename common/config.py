@@ -71,7 +71,9 @@ class TrainConfig:
                     "'cvae-bc' (cVAE with a bidirectional-GRU trajectory encoder, the policy as decoder).",
                     choices=("ours", "ours-no-sia", "gail", "infogail", "bc", "cvae-bc"))
     info_coef: float = _f(0.1, "infogail: weight of log q(z | window) added to the discriminator reward.", lo=0)
-    bc_iterations: int = _f(100_000, "bc / cvae-bc: gradient steps (the paper's 100,000).", lo=1)
+    bc_iterations: int = _f(100_000, "bc: gradient steps (the paper's 100,000).", lo=1)
+    cvae_bc_iterations: int = _f(100_000, "cvae-bc: gradient steps (the paper's 100,000; each reads whole "
+                                 "trajectories through the GRU, far slower per step than bc on a CPU).", lo=1)
     bc_batch: int = _f(256, "bc: expert (s, a) pairs per gradient step (the paper's 256).", lo=1)
     cvae_bc_trajectories: int = _f(16, "cvae-bc: whole expert trajectories per gradient step (the GRU reads each "
                                    "one end to end; on a CPU its cost grows with their length, hardly with "
@@ -166,6 +168,15 @@ class TrainConfig:
                 f"(actors*envs_per_actor*horizon = {self.actors * self.envs_per_actor * self.horizon})")
         if self.log_std_init < self.log_std_min:
             raise ConfigError(f"log_std_init={self.log_std_init} is below log_std_min={self.log_std_min}")
+
+    @property
+    def total_iterations(self) -> int:
+        """Length of a run of this model: PPO iterations, or gradient steps for bc / cvae-bc."""
+        if self.model == "bc":
+            return self.bc_iterations
+        if self.model == "cvae-bc":
+            return self.cvae_bc_iterations
+        return self.iterations
 
     # --- building ---------------------------------------------------------------------------
     @classmethod

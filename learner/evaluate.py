@@ -16,6 +16,8 @@ trajectories start from its first point; one that stops early is padded with its
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 from dataclasses import dataclass
@@ -256,7 +258,8 @@ def motion_interpolation(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, 
     z = (1.0 - alpha)[:, None] * za + alpha[:, None] * zb
     start = starts[np.flatnonzero(traj_modes == 0)[0]]
     steps = 2 * task.spec.max_steps       # longer than training episodes: finer frequency resolution
-    pos = rollout_positions(run.nets, task.spec, z, np.repeat(start[None], points, axis=0), steps,
+    long_spec = dataclasses.replace(task.spec, max_steps=steps)
+    pos = rollout_positions(run.nets, long_spec, z, np.repeat(start[None], points, axis=0), steps,
                             deterministic=cfg.eval_deterministic, rng=rng)
     cad, lens = [], []
     for traj in pos:
@@ -340,6 +343,9 @@ def generate(run: LoadedRun, z: np.ndarray, *, steps: int | None, out_npz: Path,
              seed: int = 0) -> dict:
     spec = run.task.spec
     steps = steps or spec.max_steps
+    # the training horizon only bounds training episodes; generation may run longer (the
+    # environment's valid region still ends an episode)
+    spec = dataclasses.replace(spec, max_steps=max(spec.max_steps, steps))
     z = np.atleast_2d(np.asarray(z, dtype=np.float64))
     if z.shape[1] != run.cfg.latent_dim:
         raise ValueError(f"--z has {z.shape[1]} values; this run's latent dimension is {run.cfg.latent_dim}")

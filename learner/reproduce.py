@@ -64,7 +64,7 @@ def run_one(cfg: TrainConfig, run_dir: Path, *, address: str | None, eval_sample
     if done_file.is_file():
         log(f"[{cfg.model} seed {cfg.seed}] already evaluated ({done_file}); not retrained")
         return json.loads(done_file.read_text())
-    total = cfg.bc_iterations if cfg.model in ("bc", "cvae-bc") else cfg.iterations
+    total = cfg.total_iterations
     have = _trained_to(run_dir)
     t0 = time.perf_counter()
     if have < total:

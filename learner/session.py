@@ -111,7 +111,7 @@ class TrainingSession:
     @property
     def total_iterations(self) -> int:
         """Iterations of the run: PPO iterations, or gradient steps for bc / cvae-bc."""
-        return self.cfg.bc_iterations if self.cfg.model in ("bc", "cvae-bc") else self.cfg.iterations
+        return self.cfg.total_iterations
 
     def _trim_metrics_log(self, upto: int) -> None:
         """Drop log lines of iterations after the checkpoint we resume from (they will be redone)."""

@@ -145,9 +145,11 @@ FIXED = {
     }}
 
 
-def test_markdown_tables_from_fixed_results():
+def test_markdown_tables_from_fixed_results(tmp_path):
     from learner.reproduce import markdown_tables
-    md = markdown_tables(FIXED).splitlines()
+    f = tmp_path / "results.json"
+    f.write_text(json.dumps(FIXED))
+    md = markdown_tables(json.loads(f.read_text())).splitlines()
     assert "### circle: Table 1, R-MSE (x1e-3), mean ± sd over 2 seed(s)" in md
     assert "| Ours | 0.500 ± 0.250 | 0.156 |" in md
     assert not any(line.startswith("| BC |") for line in md[:6])          # BC has no encoder: not in Table 1
