@@ -235,7 +235,7 @@ def _protect_codes(argv: list[str]) -> list[str]:
             out.append(f"--z={argv[i + 1]}")
             i += 2
             continue
-        if a == "--interpolate" and i + 2 < len(argv) + 0 and all(_CODE.match(v) for v in argv[i + 1:i + 3]):
+        if a == "--interpolate" and i + 2 < len(argv) and all(_CODE.match(v) for v in argv[i + 1:i + 3]):
             out.extend([f"--interpolate-from={argv[i + 1]}", f"--interpolate-to={argv[i + 2]}"])
             i += 3
             continue

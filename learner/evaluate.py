@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,7 +99,6 @@ def encode_windows(nets: Nets, arrays: ExpertArrays, idx: np.ndarray) -> tuple[n
     return mu.numpy(), logvar.numpy()
 
 
-@torch.no_grad()
 def model_size_mb(nets: Nets) -> float:
     """Parameters of the networks the model trains (see Nets.used_modules), in MB (10^6 bytes,
     float32 as saved)."""
@@ -129,14 +126,8 @@ def posterior_codes(nets: Nets, arrays: ExpertArrays, traj: np.ndarray, rng: np.
     if model == "cvae-bc":
         mus, lvs = [], []
         for c0 in range(0, len(traj), 256):
-            ids = np.asarray(traj[c0:c0 + 256])
-            lens = arrays.step_offsets[ids + 1] - arrays.step_offsets[ids]
-            L = int(lens.max())
-            rows = arrays.step_offsets[ids][:, None] + np.minimum(np.arange(L)[None, :], lens[:, None] - 1)
-            mask = (np.arange(L)[None, :] < lens[:, None])[..., None]
-            obs = torch.from_numpy(np.where(mask, arrays.states[rows], 0.0).astype(np.float32))
-            act = torch.from_numpy(np.where(mask, arrays.actions[rows], 0.0).astype(np.float32))
-            mu, lv = nets.traj_encoder(obs, act, torch.from_numpy(lens))
+            obs, act, lens = arrays.padded_trajectories(traj[c0:c0 + 256])
+            mu, lv = nets.traj_encoder(torch.from_numpy(obs), torch.from_numpy(act), torch.from_numpy(lens))
             mus.append(mu.numpy())
             lvs.append(lv.numpy())
         return np.concatenate(mus), np.concatenate(lvs)

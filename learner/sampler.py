@@ -45,6 +45,18 @@ class ExpertArrays:
         traj = self.window_trajectory(idx)
         return self.step_offsets[traj] + (idx - self.window_offsets[traj])
 
+    def padded_trajectories(self, traj: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Whole trajectories ``traj``, zero-padded to the longest: states (n, L, obs_dim),
+        actions (n, L, act_dim) float32, lengths (n,) int64."""
+        traj = np.asarray(traj, dtype=np.int64)
+        lens = self.step_offsets[traj + 1] - self.step_offsets[traj]
+        L = int(lens.max())
+        rows = self.step_offsets[traj][:, None] + np.minimum(np.arange(L)[None, :], lens[:, None] - 1)
+        mask = (np.arange(L)[None, :] < lens[:, None])[..., None]
+        obs = np.where(mask, self.states[rows], 0.0).astype(np.float32)
+        act = np.where(mask, self.actions[rows], 0.0).astype(np.float32)
+        return obs, act, lens
+
     def window_features(self, idx: np.ndarray) -> np.ndarray:
         """(n, window*(obs_dim+act_dim)) float32, steps in time order, each step [s, a]."""
         idx = np.asarray(idx, dtype=np.int64)

@@ -4,7 +4,6 @@ checkpoints, the metrics log and the progress line."""
 from __future__ import annotations
 
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -13,6 +12,7 @@ from typing import Callable
 
 import torch
 
+from common.atomic import atomic_write_text
 from common.config import TrainConfig
 from learner.checkpoint import load_latest, save_checkpoint
 from learner.sampler import ExpertArrays, build_expert_arrays
@@ -22,15 +22,6 @@ from learner.update import Learner
 
 class RunDirError(RuntimeError):
     pass
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "w") as fh:
-        fh.write(text)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
 
 
 def progress_line(it: int, total: int, m: dict, sps: float) -> str:
@@ -94,14 +85,14 @@ class TrainingSession:
         elif (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir()):
             raise RunDirError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
         run_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write(run_dir / "config.toml", cfg.to_toml())
+        atomic_write_text(run_dir / "config.toml", cfg.to_toml())
         info = {
             "train_digest": task.train.digest(), "train_source": task.train.source,
             "train_trajectories": task.train.num_trajectories,
             "heldout_digest": task.heldout.digest(), "heldout_source": task.heldout.source,
             "heldout_trajectories": task.heldout.num_trajectories,
         }
-        _atomic_write(run_dir / "expert.json", json.dumps(info, indent=2) + "\n")
+        atomic_write_text(run_dir / "expert.json", json.dumps(info, indent=2) + "\n")
         s._mlog = open(run_dir / "metrics.jsonl", "a")
         log(f"run directory: {run_dir.resolve()}  (metrics: metrics.jsonl, checkpoints: checkpoints/)")
         log(f"task {cfg.env}: {task.train.num_trajectories} expert trajectories, {expert.num_windows} windows; "
@@ -125,7 +116,7 @@ class TrainingSession:
                     keep.append(line)
             except (ValueError, AttributeError):
                 continue   # a torn last line from a crash
-        _atomic_write(path, "".join(k + "\n" for k in keep))
+        atomic_write_text(path, "".join(k + "\n" for k in keep))
 
     def record(self, it: int, metrics: dict, steps: int, dt: float) -> dict:
         self.maybe_evaluate(it, metrics)

@@ -327,13 +327,7 @@ class Learner:
     # -- behaviour cloning (models bc and cvae-bc; no rollouts) ----------------------------
     def trajectory_batch(self, traj: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Whole expert trajectories, zero-padded: obs (n, L, od), actions (n, L, ad), lengths (n,)."""
-        ex = self.expert
-        lens = ex.step_offsets[traj + 1] - ex.step_offsets[traj]
-        L = int(lens.max())
-        rows = ex.step_offsets[traj][:, None] + np.minimum(np.arange(L)[None, :], lens[:, None] - 1)
-        mask = np.arange(L)[None, :] < lens[:, None]
-        obs = np.where(mask[..., None], ex.states[rows], 0.0).astype(np.float32)
-        act = np.where(mask[..., None], ex.actions[rows], 0.0).astype(np.float32)
+        obs, act, lens = self.expert.padded_trajectories(traj)
         return torch.from_numpy(obs), torch.from_numpy(act), torch.from_numpy(lens)
 
     def bc_step(self) -> dict[str, float]:
