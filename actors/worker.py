@@ -14,7 +14,7 @@ import numpy as np
 from common.envs import KinematicSpec, KinematicVecEnv
 from common.numpy_policy import NumpyActorModel
 from common.trajectory import Rollout
-from learner.sampler import ExpertArrays
+from common.expert_arrays import ExpertArrays
 
 
 class RolloutWorker:

@@ -4,13 +4,13 @@ import json
 import sys
 import tempfile
 
-from learner.service import prepare_local_ray_env
+from learner.runtime.ray_service import prepare_local_ray_env
 
 prepare_local_ray_env()
 from ray.cluster_utils import Cluster  # noqa: E402
 
 from common.config import TrainConfig  # noqa: E402
-from learner.service import train_ray  # noqa: E402
+from learner.runtime.ray_service import train_ray  # noqa: E402
 
 cluster = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
 cluster.add_node(num_cpus=1)

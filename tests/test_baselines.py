@@ -10,9 +10,9 @@ import torch
 
 from actors.worker import RolloutWorker
 from common.config import TrainConfig
-from learner.sampler import build_expert_arrays
-from learner.task import load_task
-from learner.update import Learner, policy_windows
+from common.expert_arrays import build_expert_arrays
+from learner.data.task import load_task
+from learner.algo.learner import Learner, policy_windows
 
 SMALL = dict(env="traffic", demos_per_mode=16, actors=2, horizon=64, minibatch=32, disc_minibatch=64,
              eval_trajectories=6, eval_samples=6, metrics_port=-1)
@@ -111,7 +111,7 @@ def test_bc_models_reduce_their_nll(model, steps):
 
 
 def test_model_sizes_count_the_models_networks():
-    from learner.evaluate import model_size_mb
+    from learner.eval.evaluate import model_size_mb
     sizes = {m: model_size_mb(_setup(m)[3].nets) for m in ("bc", "gail", "infogail", "ours", "cvae-bc")}
     assert sizes["bc"] < sizes["gail"] < sizes["infogail"]
     assert sizes["infogail"] == pytest.approx(sizes["ours"])     # posterior has the encoder's shape
@@ -121,8 +121,8 @@ def test_model_sizes_count_the_models_networks():
 
 
 def test_evaluation_without_an_encoder_has_no_r_mse(tmp_path):
-    from learner.bc import train_bc
-    from learner.evaluate import evaluate_run, load_run
+    from learner.runtime.offline import train_bc
+    from learner.eval.evaluate import evaluate_run, load_run
     cfg = TrainConfig(**{**SMALL, "model": "bc", "bc_iterations": 5, "checkpoint_every": 5})
     train_bc(cfg, tmp_path / "bc", log=lambda m: None)
     res = evaluate_run(load_run(tmp_path / "bc"), log=lambda m: None)
@@ -146,7 +146,7 @@ FIXED = {
 
 
 def test_markdown_tables_from_fixed_results(tmp_path):
-    from learner.reproduce import markdown_tables
+    from learner.tools.reproduce import markdown_tables
     f = tmp_path / "results.json"
     f.write_text(json.dumps(FIXED))
     md = markdown_tables(json.loads(f.read_text())).splitlines()
@@ -158,7 +158,7 @@ def test_markdown_tables_from_fixed_results(tmp_path):
 
 
 def test_summarize_mean_and_sample_sd():
-    from learner.reproduce import summarize
+    from learner.tools.reproduce import summarize
     runs = {"ours": [{"r_mse_x1e3": 1.0, "s_mse_x1e3": 2.0, "min_mode_share": 0.1, "silhouette": 0.9,
                       "model_size_mb": 0.3},
                      {"r_mse_x1e3": 3.0, "s_mse_x1e3": 4.0, "min_mode_share": 0.3, "silhouette": 0.7,
@@ -169,8 +169,8 @@ def test_summarize_mean_and_sample_sd():
 
 
 def test_reproduce_resumes_after_interruption(tmp_path, monkeypatch):
-    from learner import reproduce as rp
-    from learner.update import Learner as L
+    from learner.tools import reproduce as rp
+    from learner.algo.learner import Learner as L
     sets = [f"{k}={v}" for k, v in SMALL.items() if k != "env"] + ["bc_iterations=30", "checkpoint_every=5",
                                                                    "log_every=1000"]
     out = tmp_path / "rep"
@@ -207,7 +207,7 @@ def test_reproduce_resumes_after_interruption(tmp_path, monkeypatch):
 
 
 def test_infogail_reward_is_gail_reward_plus_weighted_log_posterior():
-    from learner import losses
+    from learner.algo import losses
     cfg, task, expert, learner = _setup("infogail", info_coef=0.3)
     _, batch = _batch(cfg, task, expert, learner)
     rs = sorted(batch, key=lambda r: r.actor)

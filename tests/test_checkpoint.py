@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from learner.checkpoint import (
+from learner.runtime.checkpoint import (
     FORMAT,
     CheckpointError,
     checkpoint_dir,

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from learner.cli import main
+from learner.tools.cli import main
 
 TINY = ["--runtime", "inline", "--set", "demos_per_mode=8", "--set", "actors=2", "--set", "horizon=16", "--set", "minibatch=16",
         "--set", "disc_minibatch=16", "--set", "eval_trajectories=6", "--set", "eval_samples=4",

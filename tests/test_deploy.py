@@ -6,8 +6,8 @@ from pathlib import Path
 import yaml
 
 from common.config import TrainConfig
-from learner.cli import build_parser
-from learner.telemetry import METRIC_NAMES, Telemetry
+from learner.tools.cli import build_parser
+from learner.runtime.telemetry import METRIC_NAMES, Telemetry
 
 DEPLOY = Path(__file__).resolve().parents[1] / "deploy"
 
@@ -43,7 +43,7 @@ def test_kuberay_exposes_metrics_port_and_uses_the_entry_point():
     # every flag of the entry point is one the CLI knows, and every --set key exists
     args = build_parser().parse_args(entry[1:])
     TrainConfig.load(None, args.set)
-    assert (DEPLOY.parent / "pyproject.toml").read_text().count('mmgail = "learner.cli:main"') == 1
+    assert (DEPLOY.parent / "pyproject.toml").read_text().count('mmgail = "learner.tools.cli:main"') == 1
 
 
 def test_dashboard_metric_names_exist():

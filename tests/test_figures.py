@@ -3,8 +3,8 @@ import os
 import numpy as np
 import pytest
 
-from learner import figures
-from learner.figures import pca_2d, plot_generated, plot_interpolation, plot_latent, plot_reconstructions
+from learner.eval import figures
+from learner.eval.figures import pca_2d, plot_generated, plot_interpolation, plot_latent, plot_reconstructions
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 

@@ -5,16 +5,16 @@ import torch
 from common.config import TrainConfig
 from common.demos import generate_experts
 from common.envs import circle_spec
-from learner import metrics
-from learner.sampler import build_expert_arrays
-from learner.update import Learner
+from learner.eval import scores
+from common.expert_arrays import build_expert_arrays
+from learner.algo.learner import Learner
 
 
 def _silhouette(learner, arrays, modes_of_traj, rng):
     idx = rng.integers(0, arrays.num_windows, size=600)
     with torch.no_grad():
         mu, _ = learner.nets.encoder(torch.from_numpy(arrays.window_features(idx)))
-    return metrics.silhouette(mu.numpy(), modes_of_traj[arrays.window_trajectory(idx)])
+    return scores.silhouette(mu.numpy(), modes_of_traj[arrays.window_trajectory(idx)])
 
 
 def test_encoder_separates_circle_modes_with_cvae_and_contrastive_steps():

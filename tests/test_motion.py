@@ -244,7 +244,7 @@ def test_bvh_errors(tmp_path):
 # ---------------------------------------------------------------------------------------------
 
 def test_vae_loss_matches_naive_computation():
-    from learner.manifold import MotionVAE, vae_loss
+    from learner.data.manifold import MotionVAE, vae_loss
     torch.manual_seed(0)
     x = np.random.default_rng(0).normal(size=(6, 63))
     m = MotionVAE(latent=3, hidden=16, mean=x.mean(0), std=x.std(0) + 0.1)
@@ -263,7 +263,7 @@ def test_vae_loss_matches_naive_computation():
 
 
 def test_manifold_reconstructs_heldout_frames_and_saves(tmp_path):
-    from learner import manifold as mf
+    from learner.data import manifold as mf
     torch.set_num_threads(1)
     train = generate_gaits(16, frames=64, fps=30.0, seed=0).all_frames()
     held = generate_gaits(4, frames=64, fps=30.0, seed=9).all_frames()
@@ -285,7 +285,7 @@ def test_manifold_reconstructs_heldout_frames_and_saves(tmp_path):
 
 
 def test_segments():
-    from learner.manifold import segments
+    from learner.data.manifold import segments
     x = np.arange(11)[:, None].astype(float)
     parts = segments(x, 4)
     assert [len(p) for p in parts] == [4, 4, 3]
@@ -302,7 +302,7 @@ SMALL = dict(env="motion", motion_clips_per_mode=6, motion_clip_frames=48, manif
 
 
 def test_motion_task_on_manifold_and_without(tmp_path):
-    from learner.task import load_task
+    from learner.data.task import load_task
     cfg = TrainConfig(**SMALL, motion_segment=20)
     task = load_task(cfg, tmp_path, log=lambda m: None)
     assert (tmp_path / "manifold.pt").is_file()
@@ -321,7 +321,7 @@ def test_motion_task_on_manifold_and_without(tmp_path):
 
 
 def test_motion_train_generate_interpolate_eval(tmp_path, capsys):
-    from learner.cli import main
+    from learner.tools.cli import main
     run = tmp_path / "run"
     sets = [f"--set={k}={v}" for k, v in SMALL.items() if k not in ("env", "iterations", "actors")]
     assert main(["train", "--runtime", "inline", "--env", "motion", "--out", str(run), "--iterations", "2",
@@ -345,6 +345,6 @@ def test_motion_train_generate_interpolate_eval(tmp_path, capsys):
 
 
 def test_no_manifold_flag_needs_motion(capsys):
-    from learner.cli import main
+    from learner.tools.cli import main
     assert main(["train", "--env", "circle", "--no-manifold", "--iterations", "1"]) == 2
     assert "--no-manifold applies to --env motion" in capsys.readouterr().err

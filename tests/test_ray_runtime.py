@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="session")
 def ray_cluster():
-    from learner.service import prepare_local_ray_env
+    from learner.runtime.ray_service import prepare_local_ray_env
     prepare_local_ray_env()
     import ray
     ray.init(num_cpus=2, include_dashboard=False, logging_level="warning")
@@ -48,7 +48,7 @@ def _lines(run_dir):
 
 
 def test_short_run_with_8_actors(ray_cluster, tmp_path):
-    from learner.service import train_ray
+    from learner.runtime.ray_service import train_ray
     m = train_ray(tiny(), tmp_path / "r", log=lambda s: None)
     assert m["iteration"] == 4 and m["env_steps"] == 4 * 8 * 32
     assert m["policy/lag"] == 0.0
@@ -59,7 +59,7 @@ def test_short_run_with_8_actors(ray_cluster, tmp_path):
 def test_motion_task_and_a_prior_latent_baseline_run_on_ray(ray_cluster, tmp_path):
     """The motion task (custom spec with start points, 8-dim manifold) and gail (z from the prior,
     flagged in the published weights) both go through the actors and the wire."""
-    from learner.service import train_ray
+    from learner.runtime.ray_service import train_ray
     m = train_ray(tiny(env="motion", motion_clips_per_mode=6, motion_clip_frames=48, manifold_epochs=1,
                        manifold_hidden=32, iterations=2), tmp_path / "motion", log=lambda s: None)
     assert m["iteration"] == 2 and (tmp_path / "motion" / "manifold.pt").is_file()
@@ -68,14 +68,14 @@ def test_motion_task_and_a_prior_latent_baseline_run_on_ray(ray_cluster, tmp_pat
 
 
 def test_async_mode_runs_and_bounds_lag(ray_cluster, tmp_path):
-    from learner.service import train_ray
+    from learner.runtime.ray_service import train_ray
     m = train_ray(tiny(mode="async", max_policy_lag=2, iterations=5), tmp_path / "r", log=lambda s: None)
     assert m["iteration"] == 5
     assert all(x["policy/lag"] <= 2 for x in _lines(tmp_path / "r"))
 
 
 def test_killed_actors_are_restarted_and_training_continues(ray_cluster, tmp_path):
-    from learner.service import train_ray
+    from learner.runtime.ray_service import train_ray
     seen = {}
 
     def ready(info):
@@ -118,7 +118,7 @@ def _bad_messages(oversize_bytes, spec_obs=10):
 def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
     import zmq
     from common.envs import circle_spec
-    from learner.service import expected_message_bytes, train_ray
+    from learner.runtime.ray_service import expected_message_bytes, train_ray
     cfg = tiny(iterations=3)
     # over the decoder's limit (2x the expected size) but under ZeroMQ's own cut-off (8x)
     bad = _bad_messages(oversize_bytes=3 * expected_message_bytes(cfg, circle_spec()))
@@ -142,8 +142,8 @@ def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
 
 
 def test_sync_mode_is_reproducible(ray_cluster, tmp_path):
-    from learner.checkpoint import load_latest
-    from learner.service import train_ray
+    from learner.runtime.checkpoint import load_latest
+    from learner.runtime.ray_service import train_ray
     states = []
     for name in ("a", "b"):
         train_ray(tiny(iterations=3), tmp_path / name, log=lambda s: None)
@@ -156,7 +156,7 @@ def test_sync_mode_is_reproducible(ray_cluster, tmp_path):
 def test_sigkill_then_resume_continues_iteration_count(ray_cluster, tmp_path):
     address = ray_cluster.get_runtime_context().gcs_address
     run = tmp_path / "r"
-    base = [sys.executable, "-m", "learner.cli", "train", "--runtime", "ray", "--address", address,
+    base = [sys.executable, "-m", "learner.tools.cli", "train", "--runtime", "ray", "--address", address,
             "--metrics-port", "-1"]
     sets = ["--set", "demos_per_mode=16", "--set", "horizon=32", "--set", "checkpoint_every=2",
             "--set", "disc_minibatch=64"]
@@ -199,7 +199,7 @@ def test_real_prometheus_scrapes_growing_env_steps(ray_cluster, tmp_path):
         if os.environ.get("CI"):
             pytest.fail("prometheus is not installed (.ci/run installs Debian's package)")
         pytest.skip("prometheus binary not installed")
-    from learner.service import train_ray
+    from learner.runtime.ray_service import train_ray
     mport, pport = _free_port(), _free_port()
     cfg_file = tmp_path / "prometheus.yml"
     cfg_file.write_text(
@@ -241,7 +241,7 @@ def test_real_prometheus_scrapes_growing_env_steps(ray_cluster, tmp_path):
 
 def test_curve_stream_accepts_actors_and_shuts_out_plain_senders(ray_cluster, tmp_path):
     import zmq
-    from learner.service import train_ray
+    from learner.runtime.ray_service import train_ray
     ctx = zmq.Context()
     push = ctx.socket(zmq.PUSH)
     push.setsockopt(zmq.LINGER, 0)
@@ -260,7 +260,7 @@ def test_curve_stream_accepts_actors_and_shuts_out_plain_senders(ray_cluster, tm
 
 
 def test_busy_metrics_port_is_a_clear_error_before_ray_starts(tmp_path, capsys):
-    from learner.cli import main
+    from learner.tools.cli import main
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen(1)

@@ -2,7 +2,8 @@ import numpy as np
 import pytest
 
 from common.demos import ExpertSet, generate_experts
-from learner.sampler import ExpertSampler, build_expert_arrays
+from common.expert_arrays import build_expert_arrays
+from learner.algo.sampler import ExpertSampler
 
 
 def _toy_set(lengths=(7, 5, 9)):

@@ -5,8 +5,8 @@ from actors.worker import RolloutWorker
 from common.config import TrainConfig
 from common.demos import generate_experts
 from common.envs import traffic_spec
-from learner.sampler import build_expert_arrays
-from learner.update import Learner
+from common.expert_arrays import build_expert_arrays
+from learner.algo.learner import Learner
 
 
 def _setup(num_envs=3):

@@ -9,8 +9,8 @@ from pathlib import Path
 from typing import Callable
 
 from common.config import TrainConfig
-from learner.inline import StopFlag
-from learner.session import TrainingSession
+from learner.runtime.inline import StopFlag
+from learner.runtime.session import TrainingSession
 
 
 def train_bc(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,

@@ -1,4 +1,4 @@
-"""Expert sampling: windows, window pairs, expert (s, a) batches and whole-trajectory batches.
+"""The flat, read-only view of an expert set that actors and learner share.
 
 All expert steps are kept in two flat arrays (``states``, ``actions``) with per-trajectory
 offsets. A *window* is ``window`` consecutive (s, a) steps of one trajectory; windows are
@@ -87,52 +87,3 @@ def build_expert_arrays(demos: ExpertSet, *, window: int, history: int) -> Exper
         states=np.ascontiguousarray(np.concatenate(states), dtype=np.float32),
         actions=np.ascontiguousarray(np.concatenate(actions), dtype=np.float32),
         step_offsets=step_offsets, window_offsets=window_offsets, window=window)
-
-
-class ExpertSampler:
-    """Random draws from :class:`ExpertArrays` with a generator of its own."""
-
-    def __init__(self, arrays: ExpertArrays, rng: np.random.Generator) -> None:
-        self.x = arrays
-        self.rng = rng
-        self._lengths = np.diff(arrays.step_offsets)
-        self._nwin = np.diff(arrays.window_offsets)
-
-    def windows(self, n: int) -> np.ndarray:
-        """n window indices, uniform over all windows."""
-        return self.rng.integers(0, self.x.num_windows, size=n)
-
-    def _window_in(self, traj: np.ndarray) -> np.ndarray:
-        return self.x.window_offsets[traj] + (self.rng.random(len(traj)) * self._nwin[traj]).astype(np.int64)
-
-    def pairs(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """n window pairs: the first half from the same trajectory (Y=0), the rest from two
-        different trajectories (Y=1). Returns (idx1, idx2, Y)."""
-        n_same = n // 2
-        n_diff = n - n_same
-        N = self.x.num_trajectories
-        if N < 2:
-            raise ValueError("contrastive pairs need at least 2 expert trajectories")
-        t_same = self.rng.integers(0, N, size=n_same)
-        t1 = self.rng.integers(0, N, size=n_diff)
-        t2 = (t1 + self.rng.integers(1, N, size=n_diff)) % N  # never equal to t1
-        idx1 = np.concatenate([self._window_in(t_same), self._window_in(t1)])
-        idx2 = np.concatenate([self._window_in(t_same), self._window_in(t2)])
-        y = np.concatenate([np.zeros(n_same), np.ones(n_diff)]).astype(np.float32)
-        return idx1, idx2, y
-
-    def expert_steps(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """n expert (s, a) rows and, for each, a window of the SAME trajectory for its z.
-        Returns (states, actions, window indices)."""
-        rows = self.rng.integers(0, len(self.x.states), size=n)
-        traj = np.searchsorted(self.x.step_offsets, rows, side="right") - 1
-        return self.x.states[rows], self.x.actions[rows], self._window_in(traj)
-
-    def trajectory_steps(self, n_windows: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
-        """n windows and, for each, ``steps`` rows drawn uniformly (with replacement) from the
-        whole trajectory it was cut from: an unbiased estimate of the trajectory-mean NLL.
-        Returns (window indices (n,), rows (n, steps))."""
-        idx = self.windows(n_windows)
-        traj = self.x.window_trajectory(idx)
-        offs = (self.rng.random((n_windows, steps)) * self._lengths[traj][:, None]).astype(np.int64)
-        return idx, self.x.step_offsets[traj][:, None] + offs

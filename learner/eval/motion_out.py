@@ -15,7 +15,7 @@ import numpy as np  # noqa: E402
 
 from common.motion_data import write_bvh  # noqa: E402
 from common.pose import BONES, dominant_frequency, forward_kinematics, hip_flexion  # noqa: E402
-from learner import figures  # noqa: E402
+from learner.eval import figures  # noqa: E402
 
 
 def episode_length(traj: np.ndarray) -> int:

@@ -17,9 +17,9 @@ class UserError(Exception):
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from common.demos import DemoFileError
-    from learner.checkpoint import CheckpointError
-    from learner.service import RayRuntimeError
-    from learner.session import RunDirError
+    from learner.runtime.checkpoint import CheckpointError
+    from learner.runtime.ray_service import RayRuntimeError
+    from learner.runtime.session import RunDirError
     return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, RayRuntimeError, FileNotFoundError)
 
 
@@ -54,20 +54,20 @@ def cmd_train(args) -> int:
         model = "" if cfg.model == "ours" else f"-{cfg.model}"
         run_dir = Path(args.out) if args.out else Path("runs") / f"{Path(cfg.env).stem}{suffix}{model}-seed{cfg.seed}"
     if cfg.model in ("bc", "cvae-bc"):      # behaviour cloning trains in the learner, without actors
-        from learner.bc import train_bc
+        from learner.runtime.offline import train_bc
         train_bc(cfg, run_dir, resume=bool(args.resume))
     elif cfg.runtime == "ray":
-        from learner.service import train_ray
+        from learner.runtime.ray_service import train_ray
         train_ray(cfg, run_dir, resume=bool(args.resume), address=args.address)
     else:
-        from learner.inline import train_inline
+        from learner.runtime.inline import train_inline
         train_inline(cfg, run_dir, resume=bool(args.resume))
     print(f"evaluate with: mmgail eval {run_dir}")
     return 0
 
 
 def cmd_eval(args) -> int:
-    from learner.evaluate import evaluate_run, load_run
+    from learner.eval.evaluate import evaluate_run, load_run
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: no such run directory")
@@ -83,7 +83,7 @@ def cmd_eval(args) -> int:
 
 def cmd_generate(args) -> int:
     import numpy as np
-    from learner.evaluate import generate, load_run
+    from learner.eval.evaluate import generate, load_run
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: no such run directory")
@@ -118,7 +118,7 @@ def cmd_generate(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from learner.reproduce import reproduce
+    from learner.tools.reproduce import reproduce
     out = Path(args.out) if args.out else Path("runs") / f"reproduce-{Path(args.env).stem}"
     models = tuple(m.strip() for m in args.models.split(",") if m.strip())
     try:
@@ -198,7 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--actors", default="1,2,4,8", help="actor counts for the end-to-end runs")
     b.add_argument("--iterations", type=int, default=12, help="iterations per end-to-end run (first 2 are warm-up)")
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    b.set_defaults(func=lambda a: __import__("learner.bench", fromlist=["main_bench"]).main_bench(a))
+    b.set_defaults(func=lambda a: __import__("learner.tools.bench", fromlist=["main_bench"]).main_bench(a))
 
     r = sub.add_parser("reproduce", help="train and evaluate every model of the paper's comparison; tables")
     r.add_argument("--env", default="circle", help="circle | traffic | motion | PATH.npz")

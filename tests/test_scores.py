@@ -3,8 +3,8 @@ import math
 import numpy as np
 import pytest
 
-from learner import metrics
-from learner.metrics import (
+from learner.eval import scores
+from learner.eval.scores import (
     MinMseAccumulator,
     align,
     min_mse_to_candidates,
@@ -171,7 +171,7 @@ def test_chunked_paths_match(monkeypatch):
     gt = rng.random((6, 2))
     cands = rng.random((9, 8, 2))
     ref = min_mse_to_candidates(gt, cands)
-    monkeypatch.setattr(metrics, "_CHUNK_ELEMENTS", 1)
+    monkeypatch.setattr(scores, "_CHUNK_ELEMENTS", 1)
     assert min_mse_to_candidates(gt, cands) == ref
 
 
@@ -259,7 +259,7 @@ def test_nearest_mode_matches_bruteforce(monkeypatch):
     samples = [rng.random((int(rng.integers(1, 8)), 2)) for _ in range(15)]
     brute = [modes[int(np.argmin([trajectory_mse(r, s) for r in refs]))] for s in samples]
     np.testing.assert_array_equal(nearest_mode(samples, refs, modes), brute)
-    monkeypatch.setattr(metrics, "_CHUNK_ELEMENTS", 1)
+    monkeypatch.setattr(scores, "_CHUNK_ELEMENTS", 1)
     np.testing.assert_array_equal(nearest_mode(samples, refs, modes), brute)
 
 
@@ -328,7 +328,7 @@ def test_silhouette_matches_naive_on_random(monkeypatch):
     x[labels == 1] += 1.5
     ref = _naive_silhouette(x, labels)
     assert silhouette(x, labels) == pytest.approx(ref, rel=1e-10, abs=1e-12)
-    monkeypatch.setattr(metrics, "_CHUNK_ELEMENTS", 50)  # force many row chunks
+    monkeypatch.setattr(scores, "_CHUNK_ELEMENTS", 50)  # force many row chunks
     assert silhouette(x, labels) == pytest.approx(ref, rel=1e-10, abs=1e-12)
 
 

@@ -243,11 +243,3 @@ class Nets(nn.Module):
         if self.latent_from_prior:
             out["latent.prior"] = np.ones(1, dtype=np.float32)
         return out
-
-
-def parameter_bytes(module: nn.Module) -> int:
-    return sum(p.numel() * p.element_size() for p in module.parameters())
-
-
-# numpy inference for actors lives in common/numpy_policy.py (actors need no torch)
-from common.numpy_policy import NumpyActorModel  # noqa: E402,F401  (re-export)

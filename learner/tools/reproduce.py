@@ -72,17 +72,17 @@ def run_one(cfg: TrainConfig, run_dir: Path, *, address: str | None, eval_sample
         log(f"[{cfg.model} seed {cfg.seed}] {'resuming at ' + str(have) if resume else 'training'} "
             f"-> {total} {'steps' if cfg.model in ('bc', 'cvae-bc') else 'iterations'} in {run_dir}")
         if cfg.model in ("bc", "cvae-bc"):
-            from learner.bc import train_bc
+            from learner.runtime.offline import train_bc
             train_bc(cfg, run_dir, resume=resume, log=log)
         elif cfg.runtime == "ray":
-            from learner.service import train_ray
+            from learner.runtime.ray_service import train_ray
             train_ray(cfg, run_dir, resume=resume, address=address, log=log)
         else:
-            from learner.inline import train_inline
+            from learner.runtime.inline import train_inline
             train_inline(cfg, run_dir, resume=resume, log=log)
         if _trained_to(run_dir) < total:
             raise KeyboardInterrupt   # stopped by a signal: leave the rest for the next run
-    from learner.evaluate import evaluate_run, load_run
+    from learner.eval.evaluate import evaluate_run, load_run
     log(f"[{cfg.model} seed {cfg.seed}] evaluating")
     res = evaluate_run(load_run(run_dir), samples=eval_samples, figures_dir=run_dir, log=log)
     res["train_seconds"] = time.perf_counter() - t0
@@ -153,7 +153,7 @@ def panels(out_png: Path, run_dirs: dict[str, Path], figure: str, title: str) ->
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from learner import figures
+    from learner.eval import figures
     items = [(m, d / figure) for m, d in run_dirs.items() if (d / figure).is_file()]
     if not items:
         return None

@@ -21,10 +21,11 @@ import torch
 
 from common.config import TrainConfig
 from common.envs import KinematicSpec
-from common.networks import Dims, Nets
+from learner.algo.networks import Dims, Nets
 from common.trajectory import Rollout
-from learner import losses
-from learner.sampler import ExpertArrays, ExpertSampler
+from learner.algo import losses
+from common.expert_arrays import ExpertArrays
+from learner.algo.sampler import ExpertSampler
 
 
 def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> Nets:

@@ -15,7 +15,7 @@ from typing import Callable
 
 from actors.worker import RolloutWorker
 from common.config import TrainConfig
-from learner.session import RunDirError, TrainingSession, progress_line  # noqa: F401  (re-exported)
+from learner.runtime.session import RunDirError, TrainingSession, progress_line  # noqa: F401  (re-exported)
 
 
 class StopFlag:

@@ -27,9 +27,9 @@ from typing import Callable
 import numpy as np
 
 from common.config import TrainConfig
-from learner.inline import StopFlag
-from learner.session import TrainingSession
-from learner.telemetry import Telemetry
+from learner.runtime.inline import StopFlag
+from learner.runtime.session import TrainingSession
+from learner.runtime.telemetry import Telemetry
 
 
 class RayRuntimeError(RuntimeError):

@@ -26,12 +26,12 @@ import torch
 
 from common.config import TrainConfig
 from common.envs import KinematicSpec, KinematicVecEnv
-from common.networks import Nets
-from learner import figures, metrics
-from learner.checkpoint import load_latest
-from learner.sampler import ExpertArrays, build_expert_arrays
-from learner.task import Task, load_task
-from learner.update import build_nets
+from learner.algo.networks import Nets
+from learner.eval import figures, scores
+from learner.runtime.checkpoint import load_latest
+from common.expert_arrays import ExpertArrays, build_expert_arrays
+from learner.data.task import Task, load_task
+from learner.algo.learner import build_nets
 
 MAX_BATCH = 8192  # rollouts stepped together
 
@@ -155,8 +155,8 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
         held = held.subset(np.sort(order[:n_gt]))
     else:
         held = held.subset(np.arange(n_gt))
-    low, high = metrics.position_bounds(list(task.train.positions))
-    gts = [metrics.normalize(p, low, high) for p in held.positions]
+    low, high = scores.position_bounds(list(task.train.positions))
+    gts = [scores.normalize(p, low, high) for p in held.positions]
     starts = np.stack([p[0] for p in held.positions])
     arrays = build_expert_arrays(held, window=cfg.window, history=spec.history)
     latent = cfg.latent_dim
@@ -169,7 +169,7 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     has_encoder = posterior_codes(nets, arrays, np.zeros(1, dtype=np.int64), rng) is not None
     r_mse = None
     if has_encoder:
-        acc_r = metrics.MinMseAccumulator(gts)
+        acc_r = scores.MinMseAccumulator(gts)
         for c0 in range(0, n_gt, per_chunk):
             ids = np.arange(c0, min(n_gt, c0 + per_chunk))
             traj = np.repeat(ids, K)
@@ -177,26 +177,26 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
             z = mu + np.exp(0.5 * logvar) * rng.standard_normal(mu.shape)
             steps = max(len(gts[i]) for i in ids) - 1
             pos = rollout_positions(nets, spec, z, starts[traj], steps, deterministic=det, rng=rng)
-            pos = metrics.normalize(pos, low, high)
+            pos = scores.normalize(pos, low, high)
             for j, i in enumerate(ids):
                 acc_r.update(np.full(K, i), pos[j * K:(j + 1) * K])
         r_mse = acc_r.mean()
     # S-MSE and mode coverage -------------------------------------------------------------------
     z_prior = rng.standard_normal((K, latent))
-    acc_s = metrics.MinMseAccumulator(gts)
+    acc_s = scores.MinMseAccumulator(gts)
     cover_samples = []
     for c0 in range(0, n_gt, per_chunk):
         ids = np.arange(c0, min(n_gt, c0 + per_chunk))
         traj = np.repeat(ids, K)
         z = np.tile(z_prior, (len(ids), 1))
         steps = max(len(gts[i]) for i in ids) - 1
-        pos = metrics.normalize(rollout_positions(nets, spec, z, starts[traj], steps, deterministic=det, rng=rng),
+        pos = scores.normalize(rollout_positions(nets, spec, z, starts[traj], steps, deterministic=det, rng=rng),
                                 low, high)
         for j, i in enumerate(ids):
             block = pos[j * K:(j + 1) * K]
             acc_s.update(np.full(K, i), block)
             if i < K:
-                cover_samples.append(metrics.align(block[i], len(gts[i])))
+                cover_samples.append(scores.align(block[i], len(gts[i])))
     s_mse = acc_s.mean()
     result: dict = {
         "checkpoint": str(run.checkpoint) if run.checkpoint is not None else None,
@@ -214,11 +214,11 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     wmodes = held.modes[wtraj] if held.modes is not None else None
     if held.modes is not None:
         names = list(held.mode_names or [str(m) for m in range(int(held.modes.max()) + 1)])
-        sample_modes = metrics.nearest_mode(cover_samples, gts, held.modes)
-        cov = metrics.mode_coverage(sample_modes, len(names))
+        sample_modes = scores.nearest_mode(cover_samples, gts, held.modes)
+        cov = scores.mode_coverage(sample_modes, len(names))
         result["mode_coverage"] = {names[m]: cov[m] for m in range(len(names))}
         result["min_mode_share"] = min(cov)
-        result["silhouette"] = (metrics.silhouette(means, wmodes)
+        result["silhouette"] = (scores.silhouette(means, wmodes)
                                 if means is not None and len(np.unique(wmodes)) > 1 else None)
     else:
         names = None
@@ -242,7 +242,7 @@ def motion_interpolation(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, 
     1's; roll out from a start of mode 0 with (1 - alpha) z_a + alpha z_b for ``points`` alphas;
     decode; cadence (Hz) = dominant frequency of the decoded left-hip flexion. Reports whether
     the cadence changes monotonically with alpha."""
-    from learner.motion_out import cadence_hz, episode_length
+    from learner.eval.motion_out import cadence_hz, episode_length
     cfg, task = run.cfg, run.task
     za, zb = means[wmodes == 0].mean(0), means[wmodes == 1].mean(0)
     alpha = np.linspace(0.0, 1.0, points)
@@ -262,7 +262,7 @@ def motion_interpolation(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, 
     out = {"alpha": alpha.tolist(), "z": z.tolist(), "cadence_hz": cad, "frames": lens,
            "monotonic": mono, "steps": steps}
     if figures_dir is not None:
-        from learner.motion_out import plot_manifold, plot_stick_strip
+        from learner.eval.motion_out import plot_manifold, plot_stick_strip
         names = task.heldout.mode_names or ("mode 0", "mode 1")
         clips = [task.motion.to_poses(traj[:n]) for traj, n in zip(pos, lens)]
         labels = [f"a={a:.2f}" + (f" ({names[0]})" if a == 0 else f" ({names[1]})" if a == 1 else "")
@@ -300,7 +300,7 @@ def _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, ou
     paths = []
     p = out / "fig5_reconstruction.png"
     figures.plot_reconstructions(p, [held.positions[i] for i in pick],
-                                 [metrics.align(r, len(held.positions[i])) for r, i in zip(rec, pick)],
+                                 [scores.align(r, len(held.positions[i])) for r, i in zip(rec, pick)],
                                  held.modes[pick] if held.modes is not None else None, names,
                                  f"{env_name}: reconstructions (iteration {run.iteration})")
     paths.append(str(p))
@@ -351,7 +351,7 @@ def generate(run: LoadedRun, z: np.ndarray, *, steps: int | None, out_npz: Path,
                            f"{Path(run.cfg.env).stem}: generated trajectories")
     info = {"npz": str(out_npz), "png": str(out_png), "steps": steps, "z": z.tolist()}
     if run.task.motion is not None:
-        from learner.motion_out import write_motion_outputs
+        from learner.eval.motion_out import write_motion_outputs
         info["motion"] = write_motion_outputs(run.task, pos, z, out_npz.with_suffix(""),
                                               title=f"{Path(run.cfg.env).stem}: decoded motion")
     return info

@@ -28,7 +28,7 @@ class MotionInfo:
         """(T, d) trajectory points (manifold points, or poses without the manifold) -> (T, 63) poses."""
         if self.manifold is None:
             return np.asarray(points, dtype=np.float64)
-        from learner.manifold import decode_points
+        from learner.data.manifold import decode_points
         return decode_points(self.manifold, points)
 
 
@@ -78,7 +78,7 @@ def load_task(cfg: TrainConfig, run_dir: str | Path | None = None, *, log: Calla
 
 def _load_motion(cfg: TrainConfig, run_dir: Path | None, log, must_have_manifold: bool) -> Task:
     from common.motion_data import MotionClips, generate_gaits, load_motion_source
-    from learner import manifold as mf
+    from learner.data import manifold as mf
 
     clips = load_motion_source(cfg.motion_source, fps=cfg.motion_fps, per_mode=cfg.motion_clips_per_mode,
                                frames=cfg.motion_clip_frames, seed=cfg.demo_seed)

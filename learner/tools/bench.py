@@ -71,9 +71,9 @@ class PeakRss:
 
 
 def _setup(cfg: TrainConfig):
-    from learner.sampler import build_expert_arrays
-    from learner.task import load_task
-    from learner.update import Learner
+    from common.expert_arrays import build_expert_arrays
+    from learner.data.task import load_task
+    from learner.algo.learner import Learner
     task = load_task(cfg)
     expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
     return task, expert, Learner(cfg, task.spec, expert)
@@ -134,8 +134,8 @@ def bench_learner(cfg: TrainConfig, seconds: float) -> dict:
 def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
     import torch
     from actors.worker import RolloutWorker
-    from learner import losses
-    from learner.update import gaussian_entropy, gaussian_log_prob
+    from learner.algo import losses
+    from learner.algo.learner import gaussian_entropy, gaussian_log_prob
     torch.set_num_threads(cfg.torch_threads)
     task, expert, learner = _setup(cfg)
     policy, value = learner.nets.policy, learner.nets.value
@@ -187,7 +187,7 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
 
 
 def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path) -> dict:
-    from learner.service import connect_ray, train_ray
+    from learner.runtime.ray_service import connect_ray, train_ray
     started = connect_ray(cfg, None, log=lambda m: None)   # sets Ray's environment before importing it
     import ray
     out: dict = {}

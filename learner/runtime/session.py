@@ -14,10 +14,10 @@ import torch
 
 from common.atomic import atomic_write_text
 from common.config import TrainConfig
-from learner.checkpoint import load_latest, save_checkpoint
-from learner.sampler import ExpertArrays, build_expert_arrays
-from learner.task import Task, load_task
-from learner.update import Learner
+from learner.runtime.checkpoint import load_latest, save_checkpoint
+from common.expert_arrays import ExpertArrays, build_expert_arrays
+from learner.data.task import Task, load_task
+from learner.algo.learner import Learner
 
 
 class RunDirError(RuntimeError):
@@ -137,7 +137,7 @@ class TrainingSession:
         cfg = self.cfg
         if not cfg.eval_every or it % cfg.eval_every:
             return
-        from learner.evaluate import LoadedRun, evaluate_run
+        from learner.eval.evaluate import LoadedRun, evaluate_run
         self.learner.nets.eval()
         try:
             res = evaluate_run(LoadedRun(self.run_dir, cfg, self.task, self.learner.nets, None, it),

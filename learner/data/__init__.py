@@ -1,0 +1,2 @@
+"""Tasks: the environment spec, training and held-out expert sets of ``cfg.env``, and the pose
+manifold of the motion task."""

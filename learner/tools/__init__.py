@@ -1,0 +1,1 @@
+"""The command line (``mmgail``), ``mmgail bench`` and ``mmgail reproduce``."""
