@@ -11,7 +11,6 @@ from __future__ import annotations
 import os
 import time
 
-import numpy as np
 
 from actors.worker import RolloutWorker
 from common.wire import encode_rollout
@@ -76,4 +75,4 @@ def derive_seed_words(seed: int, version: int, actor: int) -> list[int]:
     return [int(seed), int(version), int(actor), 0x5EED]
 
 
-__all__ = ["RolloutActor", "remote_actor_class", "derive_seed_words", "np"]
+__all__ = ["RolloutActor", "remote_actor_class", "derive_seed_words"]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.envs import KinematicSpec, KinematicVecEnv
+from common.gaussian import reparameterize
 from common.numpy_policy import NumpyActorModel
 from common.trajectory import Rollout
 from common.expert_arrays import ExpertArrays
@@ -53,7 +54,7 @@ class RolloutWorker:
         eps = self.rng.standard_normal((k, self.latent_dim)).astype(np.float32)
         mu, logvar = self.model.encode(self.expert.window_features(win))
         self._win[mask], self._eps[mask] = win, eps
-        self._z[mask] = mu + np.exp(0.5 * logvar) * eps
+        self._z[mask] = reparameterize(mu, logvar, eps)
 
     def rollout(self, horizon: int) -> Rollout:
         if self.model is None:
@@ -65,7 +66,7 @@ class RolloutWorker:
         else:
             # weights changed since the episode's z was drawn: keep (window, eps), recompute z
             mu, logvar = self.model.encode(self.expert.window_features(self._win))
-            self._z = (mu + np.exp(0.5 * logvar) * self._eps).astype(np.float32)
+            self._z = reparameterize(mu, logvar, self._eps).astype(np.float32)
         od, ad = self.spec.obs_dim, self.spec.act_dim
         obs = np.empty((horizon, B, od), np.float32)
         acts = np.empty((horizon, B, ad), np.float32)

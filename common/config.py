@@ -18,6 +18,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any, Mapping
 
+from common.models import DEFAULT_MODEL, MODEL_NAMES, describe_models, model_spec
+
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - exercised on 3.10 only
@@ -65,11 +67,7 @@ class TrainConfig:
     manifold_kl: float = _f(0.01, "Weight of the pose VAE's KL term (reconstruction is the standardized squared "
                             "error summed over the 63 dims).", lo=0.0)
     # --- model --------------------------------------------------------------------------
-    model: str = _f("ours", "Model: 'ours' (GAIL+VAIL+cVAE+contrastive), 'ours-no-sia' (without the contrastive "
-                    "loss), 'gail' (z from the prior, no encoder), 'infogail' (z from the prior, posterior "
-                    "q(z|window) and a mutual-information reward), 'bc' (maximum likelihood, z from the prior), "
-                    "'cvae-bc' (cVAE with a bidirectional-GRU trajectory encoder, the policy as decoder).",
-                    choices=("ours", "ours-no-sia", "gail", "infogail", "bc", "cvae-bc"))
+    model: str = _f(DEFAULT_MODEL, "Model: " + describe_models() + ".", choices=MODEL_NAMES)
     info_coef: float = _f(0.1, "infogail: weight of log q(z | window) added to the discriminator reward.", lo=0)
     bc_iterations: int = _f(100_000, "bc: gradient steps (the paper's 100,000).", lo=1)
     cvae_bc_iterations: int = _f(100_000, "cvae-bc: gradient steps (the paper's 100,000; each reads whole "
@@ -172,11 +170,7 @@ class TrainConfig:
     @property
     def total_iterations(self) -> int:
         """Length of a run of this model: PPO iterations, or gradient steps for bc / cvae-bc."""
-        if self.model == "bc":
-            return self.bc_iterations
-        if self.model == "cvae-bc":
-            return self.cvae_bc_iterations
-        return self.iterations
+        return int(getattr(self, model_spec(self.model).iterations_key))
 
     # --- building ---------------------------------------------------------------------------
     @classmethod

@@ -382,20 +382,21 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
 
 
 class RejectCounter:
-    """Thread-safe count of rejected messages per reason (every reason starts at 0)."""
+    """Thread-safe count of rejected messages per reason (every reason starts at 0); ``reasons``
+    defaults to the decoder's :data:`REJECT_REASONS`."""
 
-    def __init__(self) -> None:
+    def __init__(self, reasons: tuple[str, ...] = REJECT_REASONS) -> None:
         self._lock = threading.Lock()
-        self._counts = dict.fromkeys(REJECT_REASONS, 0)
+        self._counts = dict.fromkeys(reasons, 0)
 
     def add(self, reason: str) -> None:
         if reason not in self._counts:
-            raise ValueError(f"unknown reject reason {reason!r}; expected one of {REJECT_REASONS}")
+            raise ValueError(f"unknown reject reason {reason!r}; expected one of {tuple(self._counts)}")
         with self._lock:
             self._counts[reason] += 1
 
     def counts(self) -> dict[str, int]:
-        """A snapshot: reason -> count, for every reason in :data:`REJECT_REASONS` order."""
+        """A snapshot: reason -> count, for every reason in the counter's order."""
         with self._lock:
             return dict(self._counts)
 

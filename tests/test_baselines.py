@@ -12,7 +12,8 @@ from actors.worker import RolloutWorker
 from common.config import TrainConfig
 from common.expert_arrays import build_expert_arrays
 from learner.data.task import load_task
-from learner.algo.learner import Learner, policy_windows
+from learner.algo.adversarial import policy_windows
+from learner.algo.learner import Learner
 
 SMALL = dict(env="traffic", demos_per_mode=16, actors=2, horizon=64, minibatch=32, disc_minibatch=64,
              eval_trajectories=6, eval_samples=6, metrics_port=-1)
@@ -57,8 +58,7 @@ def test_prior_latent_models_act_with_z_equal_to_epsilon(model):
     assert "latent.prior" in learner.actor_weights()
     np.testing.assert_array_equal(w._z, w._eps)
     r = rollouts[0]
-    z = learner._latent(torch.zeros(r.eps.reshape(-1, cfg.latent_dim).shape[0], 1),
-                        torch.from_numpy(r.eps.reshape(-1, cfg.latent_dim)))
+    z = learner.latent.code(None, torch.from_numpy(r.eps.reshape(-1, cfg.latent_dim)))
     np.testing.assert_array_equal(z.numpy(), r.eps.reshape(-1, cfg.latent_dim))
 
 
@@ -121,10 +121,10 @@ def test_model_sizes_count_the_models_networks():
 
 
 def test_evaluation_without_an_encoder_has_no_r_mse(tmp_path):
-    from learner.runtime.offline import train_bc
+    from learner.runtime.offline import train_offline
     from learner.eval.evaluate import evaluate_run, load_run
     cfg = TrainConfig(**{**SMALL, "model": "bc", "bc_iterations": 5, "checkpoint_every": 5})
-    train_bc(cfg, tmp_path / "bc", log=lambda m: None)
+    train_offline(cfg, tmp_path / "bc", log=lambda m: None)
     res = evaluate_run(load_run(tmp_path / "bc"), log=lambda m: None)
     assert res["r_mse"] is None and res["silhouette"] is None and res["s_mse"] > 0
     assert res["model"] == "bc"
@@ -232,13 +232,13 @@ def test_infogail_reward_is_gail_reward_plus_weighted_log_posterior():
 def test_trajectory_encoder_ignores_padding():
     cfg, task, expert, learner = _setup("cvae-bc")
     traj = np.array([0, 5, 9])
-    obs, act, lens = learner.trajectory_batch(traj)
+    obs, act, lens = (torch.from_numpy(a) for a in expert.padded_trajectories(traj))
     assert obs.shape[1] == int(lens.max()) and (obs[1, int(lens[1]):] == 0).all()
     enc = learner.nets.traj_encoder
     with torch.no_grad():
         mu, lv = enc(obs, act, lens)
         for i, t in enumerate(traj):
-            o1, a1, l1 = learner.trajectory_batch(np.array([t]))
+            o1, a1, l1 = (torch.from_numpy(a) for a in expert.padded_trajectories(np.array([t])))
             m1, v1 = enc(o1, a1, l1)
             torch.testing.assert_close(mu[i:i + 1], m1, atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(lv[i:i + 1], v1, atol=1e-5, rtol=1e-5)

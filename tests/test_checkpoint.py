@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from learner.runtime.checkpoint import (
+from learner.data.checkpoint import (
     FORMAT,
     CheckpointError,
     checkpoint_dir,

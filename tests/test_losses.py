@@ -448,7 +448,7 @@ def test_contrastive_gradient_direction():
 
 
 def test_gaussian_log_prob_and_entropy_match_torch_distributions():
-    from learner.algo.learner import gaussian_entropy, gaussian_log_prob
+    from learner.algo.losses import gaussian_entropy, gaussian_log_prob
     g = torch.Generator().manual_seed(0)
     mean = torch.randn(5, 3, generator=g)
     log_std = torch.randn(3, generator=g) * 0.5

@@ -142,7 +142,7 @@ def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
 
 
 def test_sync_mode_is_reproducible(ray_cluster, tmp_path):
-    from learner.runtime.checkpoint import load_latest
+    from learner.data.checkpoint import load_latest
     from learner.runtime.ray_service import train_ray
     states = []
     for name in ("a", "b"):

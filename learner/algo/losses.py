@@ -7,8 +7,24 @@ the probability that (s, a) came from the expert. The policy reward is -log(1 - 
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch.nn import functional as F
+
+from common.gaussian import gaussian_kl_standard, reparameterize  # noqa: F401  (the shared formulas)
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def gaussian_log_prob(u: torch.Tensor, mean: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """log N(u; mean, exp(log_std)^2) summed over the last dimension (diagonal Gaussian)."""
+    return (-0.5 * ((u - mean) / log_std.exp()).pow(2) - log_std - _HALF_LOG_2PI).sum(-1)
+
+
+def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
+    """Entropy of a diagonal Gaussian with state-independent log-std."""
+    return (log_std + 0.5 + _HALF_LOG_2PI).sum()
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, last_values: torch.Tensor,
@@ -67,11 +83,6 @@ def discriminator_bce(logits_expert: torch.Tensor, logits_policy: torch.Tensor
         stats = {"acc_expert": (logits_expert > 0).float().mean(),
                  "acc_policy": (logits_policy < 0).float().mean()}
     return 0.5 * (le + lp), stats
-
-
-def gaussian_kl_standard(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
-    """KL(N(mu, exp(logvar)) || N(0, I)) per row, summed over the last dimension."""
-    return 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(-1)
 
 
 def vail_loss(bce: torch.Tensor, kl_mean: torch.Tensor, beta: float, info_constraint: float) -> torch.Tensor:

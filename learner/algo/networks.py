@@ -14,13 +14,14 @@ action space: ``log_prob`` and ``entropy`` are taken there, on both actor and le
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
+
+from common.gaussian import gaussian_kl_standard, reparameterize
+from common.models import ModelSpec
 
 
 def mlp(inp: int, hidden: int, out: int, layers: int = 3) -> nn.Sequential:
@@ -137,10 +138,10 @@ class Discriminator(nn.Module):
         logvar = logvar.clamp(-20.0, 5.0)
         if sample:
             noise = torch.randn(mu.shape, generator=generator, device=mu.device)
-            u = mu + (0.5 * logvar).exp() * noise
+            u = reparameterize(mu, logvar, noise)
         else:
             u = mu
-        kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(-1)
+        kl = gaussian_kl_standard(mu, logvar)
         return self.head(u).squeeze(-1), kl
 
 
@@ -184,52 +185,39 @@ class TrajectoryEncoder(nn.Module):
         return mu, logvar.clamp(-20.0, 5.0)
 
 
-PRIOR_LATENT_MODELS = ("gail", "infogail", "bc")
-"""Models whose policy gets z straight from N(0, I) (no encoder of expert windows)."""
-
-
 class Nets(nn.Module):
     """All learner networks of one model, sharing the normalizers.
 
     Every model has policy, value, discriminator and window encoder (so checkpoints share one
-    layout); ``model`` adds infogail's posterior (the encoder's architecture) or cvae-bc's GRU
-    trajectory encoder. :meth:`used_modules` names what the model actually trains and uses.
+    layout); the model spec's ``extra_nets`` add InfoGAIL's posterior (the encoder's
+    architecture) or cVAE-BC's GRU trajectory encoder. :meth:`used_modules` names what the model
+    actually trains and uses (its ``trained`` networks).
     """
 
     def __init__(self, dims: Dims, *, obs_mean, obs_std, act_mean, act_std, log_std_init: float,
-                 log_std_min: float, disc_kind: str, vail_dim: int, model: str = "ours",
+                 log_std_min: float, disc_kind: str, vail_dim: int, model: ModelSpec,
                  gru_hidden: int = 128) -> None:
         super().__init__()
         self.dims = dims
-        self.model = model
+        self.spec = model
         obs_norm = Normalizer(obs_mean, obs_std)
         act_norm = Normalizer(act_mean, act_std)
         self.policy = Policy(dims, obs_norm, act_norm, log_std_init=log_std_init, log_std_min=log_std_min)
         self.value = ValueNet(dims, obs_norm)
         self.disc = Discriminator(dims, obs_norm, act_norm, kind=disc_kind, bottleneck=vail_dim)
         self.encoder = Encoder(dims, obs_norm, act_norm)
-        if model == "infogail":
-            self.posterior = Encoder(dims, obs_norm, act_norm)
-        if model == "cvae-bc":
-            self.traj_encoder = TrajectoryEncoder(dims, obs_norm, act_norm, gru_hidden)
+        extra = {"posterior": lambda: Encoder(dims, obs_norm, act_norm),
+                 "traj_encoder": lambda: TrajectoryEncoder(dims, obs_norm, act_norm, gru_hidden)}
+        for name in model.extra_nets:
+            setattr(self, name, extra[name]())
 
     @property
     def latent_from_prior(self) -> bool:
-        return self.model in PRIOR_LATENT_MODELS
+        return self.spec.latent_from_prior
 
     def used_modules(self) -> dict[str, nn.Module]:
         """The networks this model trains (what its model size counts)."""
-        m = self.model
-        out: dict[str, nn.Module] = {"policy": self.policy}
-        if m in ("ours", "ours-no-sia", "gail", "infogail"):
-            out.update(value=self.value, disc=self.disc)
-        if m in ("ours", "ours-no-sia"):
-            out["encoder"] = self.encoder
-        if m == "infogail":
-            out["posterior"] = self.posterior
-        if m == "cvae-bc":
-            out["traj_encoder"] = self.traj_encoder
-        return out
+        return {name: getattr(self, name) for name in self.spec.trained}
 
     def actor_weights(self) -> dict[str, np.ndarray]:
         """What an actor needs to act: policy and encoder, as float32 numpy arrays. For models

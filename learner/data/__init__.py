@@ -1,2 +1,2 @@
-"""Tasks: the environment spec, training and held-out expert sets of ``cfg.env``, and the pose
-manifold of the motion task."""
+"""What a run reads and writes besides its logs: the task of ``cfg.env`` (environment spec,
+training and held-out expert sets), the motion task's pose manifold file, and checkpoints."""

@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from common.atomic import atomic_write_bytes
+from common.gaussian import gaussian_kl_standard, reparameterize
 from common.pose import POSE_DIM
 
 MANIFOLD_FILE = "manifold.pt"
@@ -62,11 +63,11 @@ def vae_loss(model: MotionVAE, poses: torch.Tensor, kl_weight: float, gen: torch
     """Mean squared error of the standardized reconstruction (summed over the 63 dims, averaged
     over frames) + kl_weight * KL(q(y|x) || N(0, I)) averaged over frames."""
     mu, logvar = model.encode(poses)
-    y = mu + (0.5 * logvar).exp() * torch.randn(mu.shape, generator=gen)
+    y = reparameterize(mu, logvar, torch.randn(mu.shape, generator=gen))
     rec = model.dec(y)
     target = (poses - model.mean) / model.std
     mse = (rec - target).pow(2).sum(-1).mean()
-    kl = 0.5 * (mu.pow(2) + logvar.exp() - 1.0 - logvar).sum(-1).mean()
+    kl = gaussian_kl_standard(mu, logvar).mean()
     return mse + kl_weight * kl, {"mse": float(mse.detach()), "kl": float(kl.detach())}
 
 

@@ -26,9 +26,10 @@ import torch
 
 from common.config import TrainConfig
 from common.envs import KinematicSpec, KinematicVecEnv
+from common.gaussian import reparameterize
 from learner.algo.networks import Nets
 from learner.eval import figures, scores
-from learner.runtime.checkpoint import load_latest
+from learner.data.checkpoint import load_latest
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.data.task import Task, load_task
 from learner.algo.learner import build_nets
@@ -111,19 +112,25 @@ def model_size_mb(nets: Nets) -> float:
     return total / 1e6
 
 
-@torch.no_grad()
-def posterior_codes(nets: Nets, arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Generator
-                    ) -> tuple[np.ndarray, np.ndarray] | None:
-    """(mu, logvar) of q(z | data) for trajectories ``traj`` of ``arrays``: a random window of each
-    through the window encoder (ours, ours-no-sia) or infogail's posterior, the whole trajectory
-    through cvae-bc's GRU encoder; None for models without an encoder (bc, gail)."""
-    model = nets.model
-    if model in ("ours", "ours-no-sia", "infogail"):
+class _WindowCodes:
+    """Codes from a window network (the window encoder, or InfoGAIL's posterior): a random window
+    of each trajectory."""
+    per_trajectory = 8          # windows per held-out trajectory in the latent plots and silhouette
+
+    def __init__(self, net: str) -> None:
+        self.net = net
+
+    def __call__(self, nets: Nets, arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Generator):
         feats = torch.from_numpy(arrays.window_features(_window_choice(arrays, traj, rng)))
-        net = nets.posterior if model == "infogail" else nets.encoder
-        mu, logvar = net(feats)
+        mu, logvar = getattr(nets, self.net)(feats)
         return mu.numpy(), logvar.numpy()
-    if model == "cvae-bc":
+
+
+class _TrajectoryCodes:
+    """Codes of whole trajectories through cVAE-BC's GRU encoder."""
+    per_trajectory = 1
+
+    def __call__(self, nets: Nets, arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Generator):
         mus, lvs = [], []
         for c0 in range(0, len(traj), 256):
             obs, act, lens = arrays.padded_trajectories(traj[c0:c0 + 256])
@@ -131,7 +138,21 @@ def posterior_codes(nets: Nets, arrays: ExpertArrays, traj: np.ndarray, rng: np.
             mus.append(mu.numpy())
             lvs.append(lv.numpy())
         return np.concatenate(mus), np.concatenate(lvs)
-    return None
+
+
+CODE_SOURCES = {"encoder": _WindowCodes("encoder"), "posterior": _WindowCodes("posterior"),
+                "trajectory": _TrajectoryCodes()}
+"""How each model's ``codes`` (see common/models.py) maps data to codes."""
+
+
+@torch.no_grad()
+def posterior_codes(nets: Nets, arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Generator
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+    """(mu, logvar) of q(z | data) for trajectories ``traj`` of ``arrays``, by the model's code
+    source; None for models without an encoder (they have no R-MSE)."""
+    if nets.spec.codes is None:
+        return None
+    return CODE_SOURCES[nets.spec.codes](nets, arrays, traj, rng)
 
 
 def _window_choice(arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -166,7 +187,10 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     name = run.checkpoint.name if run.checkpoint is not None else "current weights"
     log(f"evaluating {name} (iteration {run.iteration}) on {n_gt} held-out trajectories x {K} samples")
     # R-MSE (models with an encoder) ------------------------------------------------------------
-    has_encoder = posterior_codes(nets, arrays, np.zeros(1, dtype=np.int64), rng) is not None
+    has_encoder = nets.spec.has_encoder
+    # one code of trajectory 0, unused: it keeps the random stream (and so every number) as
+    # earlier versions of this evaluation drew it
+    posterior_codes(nets, arrays, np.zeros(1, dtype=np.int64), rng)
     r_mse = None
     if has_encoder:
         acc_r = scores.MinMseAccumulator(gts)
@@ -174,7 +198,7 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
             ids = np.arange(c0, min(n_gt, c0 + per_chunk))
             traj = np.repeat(ids, K)
             mu, logvar = posterior_codes(nets, arrays, traj, rng)
-            z = mu + np.exp(0.5 * logvar) * rng.standard_normal(mu.shape)
+            z = reparameterize(mu, logvar, rng.standard_normal(mu.shape))
             steps = max(len(gts[i]) for i in ids) - 1
             pos = rollout_positions(nets, spec, z, starts[traj], steps, deterministic=det, rng=rng)
             pos = scores.normalize(pos, low, high)
@@ -207,7 +231,7 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
         "s_mse_x1e3": s_mse * 1e3, "model_size_mb": model_size_mb(nets),
     }
     # latent codes of held-out windows (trajectories for cvae-bc) ------------------------------------
-    per_traj = 1 if cfg.model == "cvae-bc" else 8
+    per_traj = CODE_SOURCES[nets.spec.codes].per_trajectory if nets.spec.has_encoder else 8
     wtraj = np.repeat(np.arange(n_gt), per_traj)
     codes = posterior_codes(nets, arrays, wtraj, rng)
     means = None if codes is None else codes[0]

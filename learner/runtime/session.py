@@ -4,7 +4,6 @@ checkpoints, the metrics log and the progress line."""
 from __future__ import annotations
 
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -14,10 +13,11 @@ import torch
 
 from common.atomic import atomic_write_text
 from common.config import TrainConfig
-from learner.runtime.checkpoint import load_latest, save_checkpoint
 from common.expert_arrays import ExpertArrays, build_expert_arrays
-from learner.data.task import Task, load_task
 from learner.algo.learner import Learner
+from learner.data.checkpoint import checkpoint_name, load_latest, save_checkpoint
+from learner.data.task import Task, load_task
+from learner.eval.evaluate import LoadedRun, evaluate_run
 
 
 class RunDirError(RuntimeError):
@@ -59,7 +59,6 @@ class TrainingSession:
     start_iteration: int = 0
     env_steps: int = 0
     last_checkpoint: Path | None = None
-    rejected: dict = field(default_factory=dict)   # dropped stream messages by reason
     _mlog: object = field(default=None, repr=False)
     _t_start: float = field(default_factory=time.perf_counter, repr=False)
 
@@ -82,8 +81,6 @@ class TrainingSession:
             s.start_iteration, s.env_steps = int(state["iteration"]), int(state.get("env_steps", 0))
             s._trim_metrics_log(s.start_iteration)
             log(f"resumed from {path} at iteration {s.start_iteration}")
-        elif (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir()):
-            raise RunDirError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.toml", cfg.to_toml())
         info = {
@@ -137,7 +134,6 @@ class TrainingSession:
         cfg = self.cfg
         if not cfg.eval_every or it % cfg.eval_every:
             return
-        from learner.eval.evaluate import LoadedRun, evaluate_run
         self.learner.nets.eval()
         try:
             res = evaluate_run(LoadedRun(self.run_dir, cfg, self.task, self.learner.nets, None, it),
@@ -164,7 +160,7 @@ class TrainingSession:
 
     def finish(self, done: int) -> None:
         """Checkpoint the last finished iteration unless that is already saved, then close."""
-        saved = self.last_checkpoint is not None and self.last_checkpoint.name == f"ckpt_{done:08d}.pt"
+        saved = self.last_checkpoint is not None and self.last_checkpoint.name == checkpoint_name(done)
         if done > self.start_iteration and not saved:
             self.checkpoint(done)
         self.close()
@@ -174,6 +170,3 @@ class TrainingSession:
             self._mlog.close()
             self._mlog = None
 
-
-def stderr_log(msg: str) -> None:
-    print(msg, file=sys.stderr)

@@ -19,7 +19,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 
 from common.config import TrainConfig
 
@@ -135,7 +134,7 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
     import torch
     from actors.worker import RolloutWorker
     from learner.algo import losses
-    from learner.algo.learner import gaussian_entropy, gaussian_log_prob
+    from learner.algo.losses import gaussian_entropy, gaussian_log_prob
     torch.set_num_threads(cfg.torch_threads)
     task, expert, learner = _setup(cfg)
     policy, value = learner.nets.policy, learner.nets.value
@@ -244,4 +243,4 @@ def main_bench(args) -> int:
     return 0
 
 
-__all__ = ["main_bench", "run_bench", "PeakRss", "np"]
+__all__ = ["main_bench", "run_bench", "PeakRss"]

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from common.config import ConfigError, TrainConfig, describe_keys
+from common.models import MODEL_NAMES, model_spec
 
 
 class UserError(Exception):
@@ -17,10 +18,12 @@ class UserError(Exception):
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from common.demos import DemoFileError
-    from learner.runtime.checkpoint import CheckpointError
+    from learner.data.checkpoint import CheckpointError
     from learner.runtime.ray_service import RayRuntimeError
     from learner.runtime.session import RunDirError
-    return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, RayRuntimeError, FileNotFoundError)
+    from learner.runtime.stream import StreamError
+    return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, RayRuntimeError, StreamError,
+            FileNotFoundError)
 
 
 def _parse_z(text: str) -> list[list[float]]:
@@ -51,17 +54,10 @@ def cmd_train(args) -> int:
         if args.no_manifold and cfg.env != "motion":
             raise UserError(f"--no-manifold applies to --env motion, not {cfg.env!r}")
         suffix = "-no-manifold" if cfg.env == "motion" and not cfg.motion_manifold else ""
-        model = "" if cfg.model == "ours" else f"-{cfg.model}"
+        model = model_spec(cfg.model).run_suffix
         run_dir = Path(args.out) if args.out else Path("runs") / f"{Path(cfg.env).stem}{suffix}{model}-seed{cfg.seed}"
-    if cfg.model in ("bc", "cvae-bc"):      # behaviour cloning trains in the learner, without actors
-        from learner.runtime.offline import train_bc
-        train_bc(cfg, run_dir, resume=bool(args.resume))
-    elif cfg.runtime == "ray":
-        from learner.runtime.ray_service import train_ray
-        train_ray(cfg, run_dir, resume=bool(args.resume), address=args.address)
-    else:
-        from learner.runtime.inline import train_inline
-        train_inline(cfg, run_dir, resume=bool(args.resume))
+    from learner.runtime.trainer import train
+    train(cfg, run_dir, resume=bool(args.resume), address=args.address)
     print(f"evaluate with: mmgail eval {run_dir}")
     return 0
 
@@ -153,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="config keys (--set key=value or in FILE.toml):\n" + describe_keys())
     t.add_argument("--config", metavar="FILE.toml", help="TOML file with config keys")
     t.add_argument("--env", help="circle | traffic | motion | PATH.npz (default: circle)")
-    t.add_argument("--model", choices=("ours", "ours-no-sia", "gail", "infogail", "bc", "cvae-bc"),
+    t.add_argument("--model", choices=MODEL_NAMES,
                    help="model to train (default: ours); see the config key 'model'")
     t.add_argument("--no-manifold", action="store_true",
                    help="motion: imitate directly on the 63-dim poses (ablation; same as --set motion_manifold=false)")
@@ -204,7 +200,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--env", default="circle", help="circle | traffic | motion | PATH.npz")
     r.add_argument("--seeds", type=int, default=3, help="seeds per model (0 .. N-1)")
     r.add_argument("--out", help="output directory (default: runs/reproduce-<env>)")
-    r.add_argument("--models", default=",".join(("bc", "cvae-bc", "gail", "infogail", "ours-no-sia", "ours")),
+    r.add_argument("--models", default=",".join(MODEL_NAMES),
                    help="comma-separated subset of the models")
     r.add_argument("--runtime", choices=("ray", "inline"), help="runtime of the GAIL-family models (default: ray)")
     r.add_argument("--address", help="Ray cluster address (default: start a local one)")

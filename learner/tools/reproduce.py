@@ -19,11 +19,13 @@ import numpy as np
 
 from common.atomic import atomic_write_text
 from common.config import ConfigError, TrainConfig
+from common.models import MODEL_NAMES, model_spec
+from learner.data.checkpoint import checkpoint_iteration, list_checkpoints
+from learner.runtime.trainer import train
 
-MODELS = ("bc", "cvae-bc", "gail", "infogail", "ours-no-sia", "ours")
-ENCODER_MODELS = ("cvae-bc", "infogail", "ours-no-sia", "ours")
-LABELS = {"bc": "BC", "cvae-bc": "cVAE-BC", "gail": "GAIL", "infogail": "InfoGAIL",
-          "ours-no-sia": "Ours w/o L_sia", "ours": "Ours"}
+MODELS = MODEL_NAMES
+ENCODER_MODELS = tuple(m for m in MODEL_NAMES if model_spec(m).has_encoder)
+LABELS = {m: model_spec(m).label for m in MODEL_NAMES}
 # the paper's Tables 1 and 2 (x 1e-3); model sizes in MB
 PAPER_R_MSE = {
     "circle": {"cvae-bc": 54.252, "infogail": 2.628, "ours-no-sia": 67.075, "ours": 0.156},
@@ -43,11 +45,7 @@ PAPER_SIZE_MB = {"bc": 0.070, "cvae-bc": 1.625, "gail": 0.209, "infogail": 0.280
 
 
 def _trained_to(run_dir: Path) -> int:
-    ck = run_dir / "checkpoints"
-    if not ck.is_dir():
-        return 0
-    its = [int(p.stem.split("_")[1]) for p in ck.glob("ckpt_*.pt") if p.stem.split("_")[1].isdigit()]
-    return max(its, default=0)
+    return max((checkpoint_iteration(p) for p in list_checkpoints(run_dir)), default=0)
 
 
 def run_one(cfg: TrainConfig, run_dir: Path, *, address: str | None, eval_samples: int | None,
@@ -70,16 +68,8 @@ def run_one(cfg: TrainConfig, run_dir: Path, *, address: str | None, eval_sample
     if have < total:
         resume = have > 0
         log(f"[{cfg.model} seed {cfg.seed}] {'resuming at ' + str(have) if resume else 'training'} "
-            f"-> {total} {'steps' if cfg.model in ('bc', 'cvae-bc') else 'iterations'} in {run_dir}")
-        if cfg.model in ("bc", "cvae-bc"):
-            from learner.runtime.offline import train_bc
-            train_bc(cfg, run_dir, resume=resume, log=log)
-        elif cfg.runtime == "ray":
-            from learner.runtime.ray_service import train_ray
-            train_ray(cfg, run_dir, resume=resume, address=address, log=log)
-        else:
-            from learner.runtime.inline import train_inline
-            train_inline(cfg, run_dir, resume=resume, log=log)
+            f"-> {total} {'steps' if model_spec(cfg.model).trainer == 'bc' else 'iterations'} in {run_dir}")
+        train(cfg, run_dir, resume=resume, address=address, log=log)
         if _trained_to(run_dir) < total:
             raise KeyboardInterrupt   # stopped by a signal: leave the rest for the next run
     from learner.eval.evaluate import evaluate_run, load_run

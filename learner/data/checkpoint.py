@@ -29,12 +29,23 @@ def checkpoint_dir(run_dir: str | Path) -> Path:
     return Path(run_dir) / "checkpoints"
 
 
+def checkpoint_name(iteration: int) -> str:
+    """The file name of the checkpoint of ``iteration`` (at least 8 digits)."""
+    return f"ckpt_{iteration:08d}.pt"
+
+
+def checkpoint_iteration(path: Path) -> int | None:
+    """The iteration a checkpoint file name stands for; None if it is not one."""
+    m = _NAME.match(Path(path).name)
+    return int(m.group(1)) if m else None
+
+
 def list_checkpoints(run_dir: str | Path) -> list[Path]:
     """Checkpoint files, oldest first (by iteration in the name)."""
     d = checkpoint_dir(run_dir)
     if not d.is_dir():
         return []
-    found = [(int(m.group(1)), p) for p in d.iterdir() if (m := _NAME.match(p.name))]
+    found = [(it, p) for p in d.iterdir() if (it := checkpoint_iteration(p)) is not None]
     return [p for _, p in sorted(found)]
 
 
@@ -45,7 +56,7 @@ def save_checkpoint(run_dir: str | Path, iteration: int, payload: dict, *, keep:
         raise ValueError(f"iteration={iteration} must be >= 0")
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
-    final = d / f"ckpt_{iteration:08d}.pt"
+    final = d / checkpoint_name(iteration)
     tmp = d / f".tmp_{final.name}.{os.getpid()}"
     data = {**payload, "format": FORMAT, "iteration": int(iteration)}
     try:

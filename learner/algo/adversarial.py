@@ -1,0 +1,160 @@
+"""The adversarial parts a model is assembled from: where the policy's code comes from (and what
+the discriminator is conditioned on), the discriminator's objective, and the policy reward.
+
+Sign convention everywhere: the discriminator's logit is high for EXPERT samples
+(``logits_expert_is_high``); D = sigmoid(logit) is the probability that (s, a) is the expert's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import torch
+
+from common.config import TrainConfig
+from common.gaussian import reparameterize
+from common.models import ModelSpec
+from learner.algo import losses
+from learner.algo.networks import Nets
+
+
+# -- latent sources -------------------------------------------------------------------------------
+class EncoderLatent:
+    """z = mu(window) + sigma(window) * eps through the window encoder; D(s, a | z) sees the code,
+    and an expert (s, a) is conditioned on the mean code of a window of its own trajectory."""
+
+    encodes_windows = True
+
+    def code(self, enc: tuple[torch.Tensor, torch.Tensor] | None, eps: torch.Tensor) -> torch.Tensor:
+        return reparameterize(enc[0], enc[1], eps)
+
+    def disc_code(self, z: torch.Tensor) -> torch.Tensor:
+        return z
+
+    def expert_disc_code(self, nets: Nets, windows: Callable[[], torch.Tensor], n: int, dim: int) -> torch.Tensor:
+        return nets.encoder(windows())[0]
+
+
+class PriorLatent:
+    """z = eps ~ N(0, I), no encoder; the discriminator sees no code (its z input is zero)."""
+
+    encodes_windows = False
+
+    def code(self, enc, eps: torch.Tensor) -> torch.Tensor:
+        return eps
+
+    def disc_code(self, z: torch.Tensor) -> torch.Tensor:
+        return torch.zeros_like(z)
+
+    def expert_disc_code(self, nets: Nets, windows, n: int, dim: int) -> torch.Tensor:
+        return torch.zeros(n, dim)
+
+
+LATENTS = {"encoder": EncoderLatent, "prior": PriorLatent}
+
+
+def make_latent(spec: ModelSpec):
+    if spec.latent not in LATENTS:
+        raise ValueError(f"model {spec.name!r}: latent {spec.latent!r} has no adversarial trainer")
+    return LATENTS[spec.latent]()
+
+
+# -- discriminator objectives ---------------------------------------------------------------------
+class VailObjective:
+    """VAIL: BCE + beta * (mean KL of the bottleneck - I_c), then the dual step on beta."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.beta = float(cfg.vail_beta_init)
+        self.ic, self.beta_lr = cfg.vail_ic, cfg.vail_beta_lr
+
+    def loss(self, bce: torch.Tensor, kl_expert: torch.Tensor, kl_policy: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+        kl_mean = 0.5 * (kl_expert.mean() + kl_policy.mean())
+        return losses.vail_loss(bce, kl_mean, self.beta, self.ic), kl_mean
+
+    def after_step(self, kl_mean: torch.Tensor) -> None:
+        self.beta = losses.vail_beta_update(self.beta, float(kl_mean.detach()), self.ic, self.beta_lr)
+
+
+class BceObjective:
+    """Plain GAIL: the binary cross entropy alone (beta stays at its initial value, unused)."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.beta = float(cfg.vail_beta_init)
+
+    def loss(self, bce, kl_expert, kl_policy):
+        return bce, torch.zeros(())
+
+    def after_step(self, kl_mean) -> None:
+        pass
+
+
+DISC_OBJECTIVES = {"vail": VailObjective, "gail": BceObjective}
+
+
+def make_disc_objective(cfg: TrainConfig):
+    return DISC_OBJECTIVES[cfg.discriminator](cfg)
+
+
+# -- rewards --------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class RewardInputs:
+    """One rollout batch as the reward parts see it (flat rows)."""
+    obs: torch.Tensor
+    actions: torch.Tensor          # effective actions (what the environment applied)
+    z: torch.Tensor                # the episode codes
+    disc_z: torch.Tensor           # what the discriminator is conditioned on
+    policy_windows: Callable[[], torch.Tensor]   # the policy's own windows (computed on demand)
+
+
+def gail_reward(nets: Nets, x: RewardInputs) -> tuple[torch.Tensor, dict[str, float]]:
+    """r = -log(1 - D(s, a | z)) from the bottleneck mean (no sampling)."""
+    logits, _ = nets.disc.logits_expert_is_high(x.obs, x.actions, x.disc_z, sample=False)
+    return losses.reward_from_logits(logits), {}
+
+
+class InfoReward:
+    """InfoGAIL's mutual-information term: info_coef * log q(z | window of the policy's last steps)."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.coef = cfg.info_coef
+
+    def __call__(self, nets: Nets, x: RewardInputs) -> tuple[torch.Tensor, dict[str, float]]:
+        pmu, plv = nets.posterior(x.policy_windows())
+        info = losses.gaussian_log_prob(x.z, pmu, 0.5 * plv)
+        return self.coef * info, {"reward/info_mean": float(info.mean())}
+
+
+REWARDS = {"gail": lambda cfg: gail_reward, "info": InfoReward}
+
+
+def make_reward(spec: ModelSpec, cfg: TrainConfig):
+    """The model's reward: its parts summed (parts with weight 0 left out), with their stats."""
+    parts = [REWARDS[name](cfg) for name in spec.reward]
+    parts = [p for p in parts if getattr(p, "coef", 1.0) > 0]
+
+    def reward(nets: Nets, x: RewardInputs) -> tuple[torch.Tensor, dict[str, float]]:
+        total, stats = None, {}
+        for part in parts:
+            r, st = part(nets, x)
+            total = r if total is None else total + r
+            stats.update(st)
+        return total, stats
+    return reward
+
+
+def policy_windows(obs: np.ndarray, actions: np.ndarray, dones: np.ndarray, window: int) -> np.ndarray:
+    """The window ending at each rollout step: (T*B, window*(obs_dim+act_dim)), steps in time
+    order, each [s, a] (the expert windows' layout). Steps before the episode's first step in
+    this rollout repeat that first step (an episode begins at row 0 or after a done)."""
+    T, B = dones.shape
+    start = np.zeros((T, B), dtype=np.int64)
+    for t in range(1, T):
+        start[t] = np.where(dones[t - 1], t, start[t - 1])
+    t_idx = np.arange(T)[:, None, None] - (window - 1 - np.arange(window))[None, None, :]   # (T, 1, w)
+    t_idx = np.maximum(t_idx, start[:, :, None])                                          # (T, B, w)
+    b_idx = np.broadcast_to(np.arange(B)[None, :, None], t_idx.shape)
+    feats = np.concatenate([obs[t_idx, b_idx], actions[t_idx, b_idx]], axis=-1)            # (T, B, w, od+ad)
+    return np.ascontiguousarray(feats.reshape(T * B, -1), dtype=np.float32)

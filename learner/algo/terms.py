@@ -1,0 +1,151 @@
+"""Loss terms that the joint policy + encoder step adds to PPO, chosen by a model's ``joint_terms``
+(see ``common/models.py``).
+
+A term works in three phases so that the joint step can batch every term's work:
+
+1. :meth:`draw` takes what it needs from the expert set (numpy; it may name expert windows to
+   encode in :attr:`Draw.windows`);
+2. after ONE encoder pass over the windows of every term (and the PPO minibatch's),
+   :meth:`policy_rows` may ask for policy means at some (s, z) rows;
+3. after ONE policy pass over every term's rows, :meth:`loss` returns its weighted loss and its
+   statistics (detached tensors, named ``loss/...``).
+
+Each term receives only its own encoder outputs and policy means, by name: nothing is paired by
+position. A term whose weight is 0 is left out of the step altogether (it draws nothing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from common.config import TrainConfig
+from common.gaussian import reparameterize
+from learner.algo import losses
+from learner.algo.networks import Nets
+from learner.algo.sampler import ExpertSampler
+
+Gaussian = tuple[torch.Tensor, torch.Tensor]   # (mean, log-variance)
+
+
+@dataclass
+class Draw:
+    """What one term drew for one joint step."""
+    windows: np.ndarray | None = None          # expert window indices to encode
+    data: dict = field(default_factory=dict)   # anything else the term needs later
+
+
+@dataclass
+class StepContext:
+    """What every term of one joint step may read."""
+    nets: Nets
+    expert_states: torch.Tensor                # (M, obs_dim), flat expert steps
+    expert_actions: torch.Tensor               # (M, act_dim)
+    gen: torch.Generator
+    ppo_z: torch.Tensor | None = None          # codes of the PPO minibatch rows (None without PPO)
+    policy_windows: torch.Tensor | None = None  # the policy's own windows of the minibatch rows
+
+
+class JointTerm(Protocol):
+    name: str
+    weight: float
+    needs_rollout: bool
+
+    def draw(self, sampler: ExpertSampler) -> Draw: ...
+
+    def policy_rows(self, draw: Draw, enc: Gaussian | None, ctx: StepContext
+                    ) -> tuple[torch.Tensor, torch.Tensor] | None: ...
+
+    def loss(self, draw: Draw, enc: Gaussian | None, means: torch.Tensor | None, ctx: StepContext
+             ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]: ...
+
+
+class CvaeTerm:
+    """lambda_1 * (NLL + beta_kl * KL): z ~ q(z | window) reparameterized, NLL of ``vae_steps``
+    (s, a) steps drawn from the WHOLE trajectory the window was cut from (the paper's L_vae,
+    negated), KL of q against N(0, I)."""
+
+    name = "cvae"
+    needs_rollout = False
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.weight, self.kl_coef = cfg.vae_coef, cfg.kl_coef
+        self.windows, self.steps = cfg.vae_windows, cfg.vae_steps
+
+    def draw(self, sampler: ExpertSampler) -> Draw:
+        idx, rows = sampler.trajectory_steps(self.windows, self.steps)
+        return Draw(windows=idx, data={"rows": rows, "rows_flat": torch.from_numpy(rows.reshape(-1))})
+
+    def policy_rows(self, draw, enc, ctx):
+        mu, logvar = enc
+        z = reparameterize(mu, logvar, torch.randn(mu.shape, generator=ctx.gen))
+        return ctx.expert_states[draw.data["rows_flat"]], z.repeat_interleave(draw.data["rows"].shape[1], dim=0)
+
+    def loss(self, draw, enc, means, ctx):
+        policy = ctx.nets.policy
+        acts = policy.act_norm(ctx.expert_actions[draw.data["rows_flat"]])
+        logp = losses.gaussian_log_prob(acts, means, policy.clamped_log_std()).view(draw.data["rows"].shape)
+        vae, st = losses.cvae_loss(logp, enc[0], enc[1], self.kl_coef)
+        return self.weight * vae, {"loss/cvae_nll": st["nll"], "loss/cvae_kl": st["kl"]}
+
+
+class ContrastiveTerm:
+    """lambda_2 * Siamese loss on the encoder means of ``sia_pairs`` window pairs: half from the same
+    trajectory (pulled together), half from two different ones (pushed past the margin)."""
+
+    name = "contrastive"
+    needs_rollout = False
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.weight, self.margin, self.pairs = cfg.sia_coef, cfg.sia_margin, cfg.sia_pairs
+
+    def draw(self, sampler: ExpertSampler) -> Draw:
+        i1, i2, y = sampler.pairs(self.pairs)
+        return Draw(windows=np.concatenate([i1, i2]), data={"y": torch.from_numpy(y)})
+
+    def policy_rows(self, draw, enc, ctx):
+        return None
+
+    def loss(self, draw, enc, means, ctx):
+        m1, m2 = enc[0].split(len(draw.data["y"]))
+        sia = losses.contrastive_loss(m1, m2, draw.data["y"], self.margin)
+        return self.weight * sia, {"loss/contrastive": sia.detach()}
+
+
+class PosteriorTerm:
+    """InfoGAIL's posterior q(z | window of the policy's own last steps), trained by maximum
+    likelihood of the minibatch's codes (z detached: the policy is rewarded for being
+    recognizable, it is not moved by this term). Active while its reward term is
+    (``info_coef`` > 0)."""
+
+    name = "posterior"
+    needs_rollout = True
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.weight = cfg.info_coef
+
+    def draw(self, sampler: ExpertSampler) -> Draw:
+        return Draw()
+
+    def policy_rows(self, draw, enc, ctx):
+        return None
+
+    def loss(self, draw, enc, means, ctx):
+        pmu, plv = ctx.nets.posterior(ctx.policy_windows)
+        nll = -losses.gaussian_log_prob(ctx.ppo_z.detach(), pmu, 0.5 * plv).mean()
+        return nll, {"loss/posterior_nll": nll.detach()}
+
+
+TERMS: dict[str, type] = {"cvae": CvaeTerm, "contrastive": ContrastiveTerm, "posterior": PosteriorTerm}
+
+
+def make_terms(names: tuple[str, ...], cfg: TrainConfig) -> tuple[JointTerm, ...]:
+    """The model's terms, in its order, without those whose weight is 0."""
+    unknown = [n for n in names if n not in TERMS]
+    if unknown:
+        raise ValueError(f"unknown joint term(s) {unknown}; known: {sorted(TERMS)}")
+    terms = (TERMS[n](cfg) for n in names)
+    return tuple(t for t in terms if t.weight > 0)

@@ -1,0 +1,102 @@
+"""The rollout actors of the Ray runtime: starting them, their in-flight rollout calls, and what
+happens when one dies or hangs (counted; Ray restarts it ``max_restarts`` times, after that it
+is replaced by a new actor with the same index)."""
+
+from __future__ import annotations
+
+import time
+
+from common.config import TrainConfig
+from learner.runtime.telemetry import Telemetry
+
+
+class Fleet:
+    """The rollout actors, their in-flight calls and their failures."""
+
+    def __init__(self, cfg: TrainConfig, *, spec, expert, endpoint: str, tel: Telemetry, log,
+                 curve: dict | None = None) -> None:
+        import ray
+        from actors.ray_actor import remote_actor_class
+        self.ray, self.cfg, self.log, self.tel = ray, cfg, log, tel
+        self.cls = remote_actor_class(num_cpus=cfg.actor_num_cpus, max_restarts=cfg.max_restarts)
+        self.expert_ref = ray.put(expert)
+        self.spec = spec
+        self.endpoint = endpoint
+        self.curve = curve
+        self.handles = [self._new(i) for i in range(cfg.actors)]
+        self.inflight: dict = {}          # ObjectRef -> (actor, submitted_at)
+        self.restarts = 0
+        self.replacements = 0
+        self.pids: dict[int, int] = {}
+        self.failures: dict[int, int] = {}
+        self.nodes: dict[int, str | None] = {}
+
+    def _new(self, i: int):
+        return self.cls.options(name=None).remote(
+            actor_index=i, endpoint=self.endpoint, spec=self.spec, expert=self.expert_ref,
+            num_envs=self.cfg.envs_per_actor, latent_dim=self.cfg.latent_dim, seed=self.cfg.seed,
+            curve=self.curve)
+
+    def submit(self, i: int, weights_ref, version: int, seed_words) -> None:
+        ref = self.handles[i].rollout.remote(weights_ref, version, self.cfg.horizon, seed_words)
+        self.inflight[ref] = (i, time.monotonic())
+
+    def busy(self, i: int) -> bool:
+        return any(a == i for a, _ in self.inflight.values())
+
+    def poll(self) -> tuple[list[dict], list[int]]:
+        """Finished calls: (acks, actors whose call failed and that need a new call)."""
+        if not self.inflight:
+            return [], []
+        ready, _ = self.ray.wait(list(self.inflight), num_returns=len(self.inflight), timeout=0)
+        acks, failed = [], []
+        for ref in ready:
+            i, _ = self.inflight.pop(ref)
+            try:
+                ack = self.ray.get(ref)
+                self.pids[i] = ack["pid"]
+                self.nodes[i] = ack.get("node")
+                acks.append(ack)
+            except self.ray.exceptions.RayActorError as exc:
+                self._failed(i, f"actor {i} died ({type(exc).__name__})")
+                failed.append(i)
+            except self.ray.exceptions.RayTaskError as exc:
+                self.log(f"warning: actor {i} rollout raised: {exc}")
+                failed.append(i)
+        now = time.monotonic()
+        for ref, (i, t0) in list(self.inflight.items()):
+            if now - t0 > self.cfg.actor_timeout_s:
+                self.inflight.pop(ref)
+                self.log(f"warning: actor {i} did not answer for {now - t0:.0f} s; killing it")
+                self.ray.kill(self.handles[i], no_restart=False)
+                self._failed(i, f"actor {i} hung")
+                failed.append(i)
+        return acks, failed
+
+    def _failed(self, i: int, why: str) -> None:
+        """Count a failure; Ray restarts the actor ``max_restarts`` times, after that it is
+        replaced by a new actor (same index, fresh restart budget)."""
+        self.restarts += 1
+        self.tel.actor_restarts.labels(actor=str(i)).inc()
+        self.failures[i] = self.failures.get(i, 0) + 1
+        if self.failures[i] > self.cfg.max_restarts:
+            try:
+                self.ray.kill(self.handles[i], no_restart=True)
+            except Exception:
+                pass
+            self.handles[i] = self._new(i)
+            self.failures[i] = 0
+            self.replacements += 1
+            self.log(f"{why}; out of Ray restarts, replaced by a new actor")
+        else:
+            self.log(f"{why}; Ray restarts it ({self.failures[i]}/{self.cfg.max_restarts})")
+
+    def alive(self) -> int:
+        return len(self.handles)
+
+    def shutdown(self) -> None:
+        for h in self.handles:
+            try:
+                self.ray.kill(h, no_restart=True)
+            except Exception:
+                pass

@@ -1,0 +1,158 @@
+"""The learner's end of the trajectory stream, and how one batch of rollouts is gathered from it.
+
+:class:`TrajectoryStream` owns the ZeroMQ PULL socket: bind, optional CURVE keys, size limits,
+receive with validation (``common.wire.decode_rollout``), and ONE counter of rejected messages
+by reason (the wire's reasons plus ``stale``). :func:`collect_sync` and :func:`collect_async` are
+the two ways an iteration gathers its batch from the actors.
+"""
+
+from __future__ import annotations
+
+import socket
+from collections import deque
+from typing import Callable
+
+from common.config import TrainConfig
+from common.trajectory import Rollout
+from common.wire import REJECT_REASONS, RejectCounter, WireError, WireSpec, decode_rollout
+
+STREAM_REJECT_REASONS = REJECT_REASONS + ("stale",)
+"""Why the learner drops a message: the wire decoder's reasons, or ``stale`` (a rollout of an
+older policy version than the mode accepts, or a second one from the same actor in sync mode)."""
+
+
+class StreamError(RuntimeError):
+    pass
+
+
+def expected_message_bytes(cfg: TrainConfig, spec) -> int:
+    """Upper estimate of one rollout message of this config (arrays plus msgpack overhead)."""
+    T, B = cfg.horizon, cfg.envs_per_actor
+    per_step = 4 * (spec.obs_dim + spec.act_dim + 1 + cfg.latent_dim) + 8 + 1 + 8
+    return T * B * per_step + 4 * B * spec.obs_dim + 4096
+
+
+class TrajectoryStream:
+    """A bound PULL socket that yields validated rollouts; a context manager that closes socket and
+    context on exit, also when opening failed halfway."""
+
+    def __init__(self, *, wire: WireSpec, bind_address: str, curve: bool, hwm: int,
+                 on_reject: Callable[[str], None] | None = None) -> None:
+        self.wire, self.bind_address, self.curve, self.hwm = wire, bind_address, curve, hwm
+        self.rejects = RejectCounter(STREAM_REJECT_REASONS)
+        self._on_reject = on_reject
+        self._ctx = self._sock = None
+        self.endpoint: str | None = None
+        self.client_keys: dict | None = None   # what the actors need for CURVE (None without it)
+
+    def __enter__(self) -> "TrajectoryStream":
+        try:
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _open(self) -> None:
+        import zmq
+        self._ctx = zmq.Context()
+        sock = self._sock = self._ctx.socket(zmq.PULL)
+        sock.setsockopt(zmq.RCVHWM, self.hwm)
+        # beyond this ZeroMQ itself drops the message and the connection; between max_bytes and
+        # this the decoder rejects it and counts it as "oversize"
+        sock.setsockopt(zmq.MAXMSGSIZE, self.wire.max_bytes * 8)
+        sock.setsockopt(zmq.LINGER, 0)
+        if self.curve:
+            if not zmq.has("curve"):
+                raise StreamError("curve=true but this libzmq was built without CURVE support")
+            server_public, server_secret = zmq.curve_keypair()
+            client_public, client_secret = zmq.curve_keypair()
+            sock.curve_server = True
+            sock.curve_secretkey = server_secret
+            sock.curve_publickey = server_public
+            self.client_keys = {"server_public": server_public, "client_public": client_public,
+                                "client_secret": client_secret}
+        port = sock.bind_to_random_port(f"tcp://{self.bind_address}")
+        host = (self.bind_address if self.bind_address not in ("0.0.0.0", "*")
+                else socket.gethostbyname(socket.gethostname()))
+        self.endpoint = f"tcp://{host}:{port}"
+
+    def reject(self, reason: str) -> None:
+        self.rejects.add(reason)
+        if self._on_reject is not None:
+            self._on_reject(reason)
+
+    def receive(self, timeout_ms: int, *, current_version: int) -> list[Rollout]:
+        """Every message waiting (after up to ``timeout_ms`` for the first), decoded and
+        validated; bad ones are counted and dropped."""
+        import zmq
+        out: list[Rollout] = []
+        if self._sock.poll(timeout_ms) == 0:
+            return out
+        while True:
+            try:
+                buf = self._sock.recv(zmq.NOBLOCK, copy=True)
+            except zmq.Again:
+                return out
+            try:
+                out.append(decode_rollout(buf, self.wire, current_version=current_version))
+            except WireError as exc:
+                self.reject(exc.reason)
+
+    def close(self) -> None:
+        if self._sock is not None:
+            self._sock.close(linger=0)
+            self._sock = None
+        if self._ctx is not None:
+            self._ctx.term()
+            self._ctx = None
+
+
+def collect_sync(fleet, stream: TrajectoryStream, weights_ref, version: int, cfg: TrainConfig, stop,
+                 seed_words: Callable[[int, int], list[int]]) -> list[Rollout] | None:
+    """One rollout call per actor at ``version`` with its derived seed; wait for one valid rollout
+    of that version from every actor (re-asking actors whose call failed); return them in actor
+    order. None if a stop request came first."""
+    got: dict[int, Rollout] = {}
+    for i in range(cfg.actors):
+        fleet.submit(i, weights_ref, version, seed_words(version, i))
+    while len(got) < cfg.actors and not stop.set:
+        for r in stream.receive(50, current_version=version):
+            if r.version != version or r.actor in got:
+                stream.reject("stale")
+                continue
+            got[r.actor] = r
+        _, failed = fleet.poll()
+        for i in failed:
+            if i not in got:
+                fleet.submit(i, weights_ref, version, seed_words(version, i))
+    if len(got) < cfg.actors:
+        return None
+    fleet.poll()
+    return [got[i] for i in sorted(got)]
+
+
+def collect_async(fleet, stream: TrajectoryStream, pending: deque, weights_ref, version: int, cfg: TrainConfig,
+                  stop) -> list[Rollout] | None:
+    """Keep one rollout call in flight per actor with the newest weights; return the first
+    ``actors`` accepted rollouts no more than ``max_policy_lag`` versions old (the rest stay in
+    ``pending`` for the next iteration). None if a stop request came first."""
+    for i in range(cfg.actors):
+        if not fleet.busy(i):
+            fleet.submit(i, weights_ref, version, None)
+    while len(pending) < cfg.actors and not stop.set:
+        for r in stream.receive(20, current_version=version):
+            if version - r.version > cfg.max_policy_lag:
+                stream.reject("stale")
+            else:
+                pending.append(r)
+        acks, failed = fleet.poll()
+        for i in [a["actor"] for a in acks] + failed:
+            if not fleet.busy(i):
+                fleet.submit(i, weights_ref, version, None)
+    if len(pending) < cfg.actors:
+        return None
+    return [pending.popleft() for _ in range(cfg.actors)]
