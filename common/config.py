@@ -1,7 +1,10 @@
 """The one typed training configuration of mmgail.
 
-Defaults follow the paper's appendix A (PPO hyperparameters of Table A.3, the loss weights
-beta=0.005, lambda_H=0.001, lambda_1=1.0, lambda_2=0.5, latent dimension 2) and DESIGN.md.
+Defaults are taken from the paper's appendix A: the PPO hyperparameters of its Table A.3, the
+loss weights beta=0.005, lambda_H=0.001, lambda_1=1.0 and lambda_2=0.5, and a latent dimension of 2.
+
+The keys stay flat (one name, one value; TOML tables only group them), but each belongs to one
+area of :data:`AREAS`, which ``mmgail train --help`` and the README use to list them in groups.
 
 A config is frozen: it is built once (defaults, then a TOML file, then ``--set key=value``
 overrides), validated as a whole, and never changed while a run goes on. Unknown keys and bad
@@ -30,132 +33,166 @@ class ConfigError(ValueError):
     """A configuration key or value a user gave is not acceptable."""
 
 
-def _f(default: Any, doc: str, *, lo: float | None = None, hi: float | None = None,
+AREAS: tuple[str, ...] = ("data", "motion", "model", "algorithm", "runtime", "evaluation")
+"""The areas config keys are grouped by in ``--help``, in the order they are listed."""
+
+AREA_TITLES: dict[str, str] = {
+    "data": "task, expert demonstrations and the held-out set",
+    "motion": "pose data and the pose VAE manifold of the motion task (env = 'motion')",
+    "model": "which model is trained, and the keys only some models read",
+    "algorithm": "seed, run length, rollout sizes, networks, PPO, cVAE/contrastive terms, discriminator",
+    "runtime": "how a run is executed: Ray or inline, streaming, metrics, actors, checkpoints, logging",
+    "evaluation": "held-out evaluation, during training and by mmgail eval",
+}
+
+
+def _f(default: Any, doc: str, *, area: str, lo: float | None = None, hi: float | None = None,
        choices: tuple[str, ...] | None = None, lo_open: bool = False) -> Any:
-    meta = {"doc": doc, "lo": lo, "hi": hi, "choices": choices, "lo_open": lo_open}
+    if area not in AREAS:
+        raise ValueError(f"config area {area!r} is not one of {', '.join(AREAS)}")
+    meta = {"doc": doc, "area": area, "lo": lo, "hi": hi, "choices": choices, "lo_open": lo_open}
     return field(default=default, metadata=meta)
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     # --- data and environment -------------------------------------------------------------
-    env: str = _f("circle", "Task: 'circle', 'traffic', 'motion', or a path to a demonstrations .npz file.")
-    demos_per_mode: int = _f(1024, "Expert demonstrations generated per mode (built-in tasks).", lo=1)
-    demo_seed: int = _f(0, "Seed of the generated training expert set (built-in tasks).", lo=0)
-    heldout_seed: int = _f(1_000_003, "Seed of the generated held-out expert set used only by evaluation.", lo=0)
+    env: str = _f("circle", "Task: 'circle', 'traffic', 'motion', or a path to a demonstrations .npz file.",
+                  area="data")
+    demos_per_mode: int = _f(1024, "Expert demonstrations generated per mode (built-in tasks).", lo=1, area="data")
+    demo_seed: int = _f(0, "Seed of the generated training expert set (built-in tasks).", lo=0, area="data")
+    heldout_seed: int = _f(1_000_003, "Seed of the generated held-out expert set used only by evaluation.",
+                           lo=0, area="data")
     heldout_fraction: float = _f(
-        0.1, "Share of a user's .npz trajectories kept out of training for evaluation.", lo=0.0, hi=0.5)
-    max_steps: int = _f(0, "Episode length cap for a user's demos; 0 = longest demonstration.", lo=0)
+        0.1, "Share of a user's .npz trajectories kept out of training for evaluation.", lo=0.0, hi=0.5, area="data")
+    max_steps: int = _f(0, "Episode length cap for a user's demos; 0 = longest demonstration.", lo=0, area="data")
     # --- motion task (env = 'motion') -----------------------------------------------------
     motion_source: str = _f("procedural", "Pose data of the motion task: 'procedural' (built-in walk/run "
-                            "generator), an AMASS .npz or BVH file, or a directory of them.")
+                            "generator), an AMASS .npz or BVH file, or a directory of them.", area="motion")
     motion_clips_per_mode: int = _f(300, "Procedural clips generated per gait (walk, run); the paper used 3,974 "
-                                    "real clips per mode.", lo=1)
-    motion_clip_frames: int = _f(128, "Frames of each procedural clip.", lo=8)
-    motion_fps: float = _f(30.0, "Frame rate the motion data is resampled to (and BVH output uses).", lo=1.0, hi=1000.0)
-    motion_segment: int = _f(256, "Longest expert trajectory (frames); longer clips are cut into segments.", lo=8)
+                                    "real clips per mode.", lo=1, area="motion")
+    motion_clip_frames: int = _f(128, "Frames of each procedural clip.", lo=8, area="motion")
+    motion_fps: float = _f(30.0, "Frame rate the motion data is resampled to (and BVH output uses).",
+                           lo=1.0, hi=1000.0, area="motion")
+    motion_segment: int = _f(256, "Longest expert trajectory (frames); longer clips are cut into segments.",
+                             lo=8, area="motion")
     motion_manifold: bool = _f(True, "Imitate on the learned motion manifold; false = directly on the 63-dim "
-                               "poses (the paper's 'w/o manifold' ablation).")
+                               "poses (the paper's 'w/o manifold' ablation).", area="motion")
     motion_margin: float = _f(0.1, "Valid region of the manifold: the box of the encoded training frames widened "
                               "by this share of its range on each side; leaving it ends an episode.",
-                              lo=0.0, hi=10.0, lo_open=True)
-    manifold_dim: int = _f(8, "Dimension of the motion manifold (the pose VAE's latent space).", lo=1, hi=62)
-    manifold_hidden: int = _f(256, "Hidden units of the pose VAE's 2-layer encoder and decoder.", lo=8, hi=4096)
-    manifold_epochs: int = _f(32, "Training epochs of the pose VAE over all frames.", lo=1)
-    manifold_batch: int = _f(256, "Minibatch of the pose VAE.", lo=1)
-    manifold_lr: float = _f(1e-3, "Adam learning rate of the pose VAE.", lo=0.0, lo_open=True)
+                              lo=0.0, hi=10.0, lo_open=True, area="motion")
+    manifold_dim: int = _f(8, "Dimension of the motion manifold (the pose VAE's latent space).",
+                           lo=1, hi=62, area="motion")
+    manifold_hidden: int = _f(256, "Hidden units of the pose VAE's 2-layer encoder and decoder.",
+                              lo=8, hi=4096, area="motion")
+    manifold_epochs: int = _f(32, "Training epochs of the pose VAE over all frames.", lo=1, area="motion")
+    manifold_batch: int = _f(256, "Minibatch of the pose VAE.", lo=1, area="motion")
+    manifold_lr: float = _f(1e-3, "Adam learning rate of the pose VAE.", lo=0.0, lo_open=True, area="motion")
     manifold_kl: float = _f(0.01, "Weight of the pose VAE's KL term (reconstruction is the standardized squared "
-                            "error summed over the 63 dims).", lo=0.0)
+                            "error summed over the 63 dims).", lo=0.0, area="motion")
     # --- model --------------------------------------------------------------------------
-    model: str = _f(DEFAULT_MODEL, "Model: " + describe_models() + ".", choices=MODEL_NAMES)
-    info_coef: float = _f(0.1, "infogail: weight of log q(z | window) added to the discriminator reward.", lo=0)
-    bc_iterations: int = _f(100_000, "bc: gradient steps (the paper's 100,000).", lo=1)
+    model: str = _f(DEFAULT_MODEL, "Model: " + describe_models() + ".", choices=MODEL_NAMES, area="model")
+    info_coef: float = _f(0.1, "infogail: weight of log q(z | window) added to the discriminator reward.",
+                          lo=0, area="model")
+    bc_iterations: int = _f(100_000, "bc: gradient steps (the paper's 100,000).", lo=1, area="model")
     cvae_bc_iterations: int = _f(100_000, "cvae-bc: gradient steps (the paper's 100,000; each reads whole "
-                                 "trajectories through the GRU, far slower per step than bc on a CPU).", lo=1)
-    bc_batch: int = _f(256, "bc: expert (s, a) pairs per gradient step (the paper's 256).", lo=1)
+                                 "trajectories through the GRU, far slower per step than bc on a CPU).",
+                                 lo=1, area="model")
+    bc_batch: int = _f(256, "bc: expert (s, a) pairs per gradient step (the paper's 256).", lo=1, area="model")
     cvae_bc_trajectories: int = _f(16, "cvae-bc: whole expert trajectories per gradient step (the GRU reads each "
                                    "one end to end; on a CPU its cost grows with their length, hardly with "
-                                   "their number).", lo=1)
-    bc_lr: float = _f(1e-3, "bc / cvae-bc: Adam step size.", lo=0, lo_open=True, hi=1)
+                                   "their number).", lo=1, area="model")
+    bc_lr: float = _f(1e-3, "bc / cvae-bc: Adam step size.", lo=0, lo_open=True, hi=1, area="model")
     gru_hidden: int = _f(128, "cvae-bc: hidden units of the 2-layer bidirectional GRU trajectory encoder.",
-                         lo=4, hi=4096)
+                         lo=4, hi=4096, area="model")
     # --- seeds and length ---------------------------------------------------------------
-    seed: int = _f(0, "Seed of networks, rollouts and sampling.", lo=0)
-    iterations: int = _f(3000, "PPO iterations (one batch of rollouts and one update each).", lo=1)
+    seed: int = _f(0, "Seed of networks, rollouts and sampling.", lo=0, area="algorithm")
+    iterations: int = _f(3000, "PPO iterations (one batch of rollouts and one update each).", lo=1, area="algorithm")
     # --- rollout ------------------------------------------------------------------------
-    actors: int = _f(8, "Rollout workers (Ray actors in the ray runtime).", lo=1, hi=1024)
-    envs_per_actor: int = _f(1, "Environments each worker steps in one batch.", lo=1, hi=4096)
-    horizon: int = _f(128, "Steps each environment contributes per iteration (PPO horizon).", lo=1)
+    actors: int = _f(8, "Rollout workers (Ray actors in the ray runtime).", lo=1, hi=1024, area="algorithm")
+    envs_per_actor: int = _f(1, "Environments each worker steps in one batch.", lo=1, hi=4096, area="algorithm")
+    horizon: int = _f(128, "Steps each environment contributes per iteration (PPO horizon).", lo=1, area="algorithm")
     # --- networks -----------------------------------------------------------------------
-    latent_dim: int = _f(2, "Dimension of the latent code z.", lo=1, hi=64)
-    hidden: int = _f(128, "Hidden units of every MLP (3 layers, ReLU).", lo=4, hi=4096)
-    window: int = _f(4, "Length (steps of (s, a)) of the expert windows the encoder reads.", lo=1)
-    log_std_init: float = _f(-0.5, "Initial log standard deviation of the Gaussian policy.", lo=-10, hi=2)
-    log_std_min: float = _f(-5.0, "Lower clamp of the policy log standard deviation.", lo=-20, hi=0)
+    latent_dim: int = _f(2, "Dimension of the latent code z.", lo=1, hi=64, area="algorithm")
+    hidden: int = _f(128, "Hidden units of every MLP (3 layers, ReLU).", lo=4, hi=4096, area="algorithm")
+    window: int = _f(4, "Length (steps of (s, a)) of the expert windows the encoder reads.", lo=1, area="algorithm")
+    log_std_init: float = _f(-0.5, "Initial log standard deviation of the Gaussian policy.",
+                             lo=-10, hi=2, area="algorithm")
+    log_std_min: float = _f(-5.0, "Lower clamp of the policy log standard deviation.", lo=-20, hi=0, area="algorithm")
     # --- PPO ----------------------------------------------------------------------------
-    lr: float = _f(1e-4, "Adam step size of the joint policy+encoder optimizer.", lo=0, lo_open=True, hi=1)
-    value_lr: float = _f(1e-4, "Adam step size of the value network.", lo=0, lo_open=True, hi=1)
-    epochs: int = _f(4, "PPO epochs over each batch.", lo=1)
-    minibatch: int = _f(64, "PPO minibatch size (samples).", lo=1)
-    clip: float = _f(0.2, "PPO ratio clip.", lo=0, lo_open=True, hi=1)
-    gamma: float = _f(0.99, "Discount factor.", lo=0, hi=1)
-    gae_lambda: float = _f(0.95, "GAE lambda.", lo=0, hi=1)
-    ent_coef: float = _f(0.001, "lambda_H, weight of the policy entropy bonus.", lo=0)
+    lr: float = _f(1e-4, "Adam step size of the joint policy+encoder optimizer.",
+                   lo=0, lo_open=True, hi=1, area="algorithm")
+    value_lr: float = _f(1e-4, "Adam step size of the value network.", lo=0, lo_open=True, hi=1, area="algorithm")
+    epochs: int = _f(4, "PPO epochs over each batch.", lo=1, area="algorithm")
+    minibatch: int = _f(64, "PPO minibatch size (samples).", lo=1, area="algorithm")
+    clip: float = _f(0.2, "PPO ratio clip.", lo=0, lo_open=True, hi=1, area="algorithm")
+    gamma: float = _f(0.99, "Discount factor.", lo=0, hi=1, area="algorithm")
+    gae_lambda: float = _f(0.95, "GAE lambda.", lo=0, hi=1, area="algorithm")
+    ent_coef: float = _f(0.001, "lambda_H, weight of the policy entropy bonus.", lo=0, area="algorithm")
     reward_scale: float = _f(0.01, "Multiplier on the discriminator reward before GAE. Rewards near 0.7 per "
                              "step give returns near 65 at gamma 0.99, which a value net trained by Adam at "
                              "1e-4 takes thousands of iterations to reach; 0.01 keeps returns near 1.",
-                             lo=0, lo_open=True)
-    max_grad_norm: float = _f(0.5, "Gradient norm clip of every optimizer (0 = off).", lo=0)
-    normalize_advantages: bool = _f(True, "Standardize advantages per minibatch.")
+                             lo=0, lo_open=True, area="algorithm")
+    max_grad_norm: float = _f(0.5, "Gradient norm clip of every optimizer (0 = off).", lo=0, area="algorithm")
+    normalize_advantages: bool = _f(True, "Standardize advantages per minibatch.", area="algorithm")
     # --- cVAE and contrastive terms -------------------------------------------------------
-    vae_coef: float = _f(1.0, "lambda_1, weight of the cVAE term (0 = no cVAE term).", lo=0)
-    kl_coef: float = _f(0.005, "beta, weight of KL(q(z|window) || N(0, I)) in the cVAE term.", lo=0)
-    vae_windows: int = _f(16, "Expert windows per joint step for the cVAE term.", lo=1)
-    vae_steps: int = _f(16, "(s, a) steps drawn from each window's whole trajectory for the cVAE NLL.", lo=1)
-    sia_coef: float = _f(0.5, "lambda_2, weight of the contrastive loss (0 = ablation without it).", lo=0)
-    sia_margin: float = _f(0.5, "Margin c of the contrastive loss.", lo=0, lo_open=True)
-    sia_pairs: int = _f(64, "Window pairs per joint step for the contrastive loss (half same, half different).", lo=2)
+    vae_coef: float = _f(1.0, "lambda_1, weight of the cVAE term (0 = no cVAE term).", lo=0, area="algorithm")
+    kl_coef: float = _f(0.005, "beta, weight of KL(q(z|window) || N(0, I)) in the cVAE term.", lo=0, area="algorithm")
+    vae_windows: int = _f(16, "Expert windows per joint step for the cVAE term.", lo=1, area="algorithm")
+    vae_steps: int = _f(16, "(s, a) steps drawn from each window's whole trajectory for the cVAE NLL.",
+                        lo=1, area="algorithm")
+    sia_coef: float = _f(0.5, "lambda_2, weight of the contrastive loss (0 = ablation without it).",
+                         lo=0, area="algorithm")
+    sia_margin: float = _f(0.5, "Margin c of the contrastive loss.", lo=0, lo_open=True, area="algorithm")
+    sia_pairs: int = _f(64, "Window pairs per joint step for the contrastive loss (half same, half different).",
+                        lo=2, area="algorithm")
     # --- discriminator ------------------------------------------------------------------
     discriminator: str = _f("vail", "Discriminator: 'vail' (information bottleneck) or 'gail' (plain).",
-                            choices=("vail", "gail"))
-    disc_lr: float = _f(1e-4, "Adam step size of the discriminator.", lo=0, lo_open=True, hi=1)
-    disc_epochs: int = _f(1, "Discriminator passes over each policy batch.", lo=1)
-    disc_minibatch: int = _f(128, "Discriminator minibatch (policy samples; as many expert samples).", lo=1)
-    vail_dim: int = _f(32, "Size of the VAIL bottleneck u.", lo=1)
-    vail_ic: float = _f(0.5, "I_c, the VAIL information constraint.", lo=0)
-    vail_beta_lr: float = _f(1e-5, "alpha_beta, step of the VAIL dual update of beta.", lo=0)
-    vail_beta_init: float = _f(0.0, "Initial VAIL beta.", lo=0)
+                            choices=("vail", "gail"), area="algorithm")
+    disc_lr: float = _f(1e-4, "Adam step size of the discriminator.", lo=0, lo_open=True, hi=1, area="algorithm")
+    disc_epochs: int = _f(1, "Discriminator passes over each policy batch.", lo=1, area="algorithm")
+    disc_minibatch: int = _f(128, "Discriminator minibatch (policy samples; as many expert samples).",
+                             lo=1, area="algorithm")
+    vail_dim: int = _f(32, "Size of the VAIL bottleneck u.", lo=1, area="algorithm")
+    vail_ic: float = _f(0.5, "I_c, the VAIL information constraint.", lo=0, area="algorithm")
+    vail_beta_lr: float = _f(1e-5, "alpha_beta, step of the VAIL dual update of beta.", lo=0, area="algorithm")
+    vail_beta_init: float = _f(0.0, "Initial VAIL beta.", lo=0, area="algorithm")
     # --- runtime ------------------------------------------------------------------------
     runtime: str = _f("ray", "Runtime: 'ray' (distributed actor-learner; local mode when no cluster address) or 'inline' (one process, for debugging).",
-                      choices=("inline", "ray"))
+                      choices=("inline", "ray"), area="runtime")
     mode: str = _f("sync", "Ray runtime: 'sync' (exact on-policy PPO, reproducible) or 'async' (overlap rollouts "
-                   "with updates).", choices=("sync", "async"))
+                   "with updates).", choices=("sync", "async"), area="runtime")
     max_policy_lag: int = _f(2, "async: rollouts more than this many versions behind are dropped (and counted).",
-                             lo=0)
+                             lo=0, area="runtime")
     metrics_port: int = _f(9400, "Prometheus /metrics port of the learner (0 = pick a free one, -1 = off).",
-                           lo=-1, hi=65535)
-    metrics_address: str = _f("127.0.0.1", "Address the /metrics endpoint binds to.")
+                           lo=-1, hi=65535, area="runtime")
+    metrics_address: str = _f("127.0.0.1", "Address the /metrics endpoint binds to.", area="runtime")
     bind_address: str = _f("127.0.0.1", "Interface the learner's trajectory socket binds to (cluster mode: "
-                           "an address the actors can reach).")
+                           "an address the actors can reach).", area="runtime")
     curve: bool = _f(False, "Encrypt and authenticate the trajectory stream with ZeroMQ CURVE (keys made per run "
-                     "and handed to the actors through Ray).")
+                     "and handed to the actors through Ray).", area="runtime")
     actor_timeout_s: float = _f(120.0, "A rollout not answered within this many seconds marks its actor hung; "
-                                "it is killed and restarted.", lo=1)
-    max_restarts: int = _f(3, "Ray restarts of a failed actor before it is replaced by a new one.", lo=0)
+                                "it is killed and restarted.", lo=1, area="runtime")
+    max_restarts: int = _f(3, "Ray restarts of a failed actor before it is replaced by a new one.",
+                           lo=0, area="runtime")
     actor_num_cpus: float = _f(0.25, "CPUs Ray reserves per rollout actor (8 x 0.25 fills 2 cores).",
-                               lo=0, hi=64)
-    ray_num_cpus: int = _f(2, "CPUs of the single-node Ray that local mode starts.", lo=1, hi=4096)
-    torch_threads: int = _f(1, "torch intra-op threads of the learner.", lo=1, hi=256)
-    checkpoint_every: int = _f(100, "Write a checkpoint every this many iterations.", lo=1)
-    keep_checkpoints: int = _f(3, "Checkpoints kept in the run directory.", lo=1)
-    log_every: int = _f(10, "Print a progress line every this many iterations.", lo=1)
+                               lo=0, hi=64, area="runtime")
+    ray_num_cpus: int = _f(2, "CPUs of the single-node Ray that local mode starts.", lo=1, hi=4096, area="runtime")
+    torch_threads: int = _f(1, "torch intra-op threads of the learner.", lo=1, hi=256, area="runtime")
+    checkpoint_every: int = _f(100, "Write a checkpoint every this many iterations.", lo=1, area="runtime")
+    keep_checkpoints: int = _f(3, "Checkpoints kept in the run directory.", lo=1, area="runtime")
+    log_every: int = _f(10, "Print a progress line every this many iterations.", lo=1, area="runtime")
     # --- evaluation ---------------------------------------------------------------------
     eval_every: int = _f(0, "Quick evaluation (R-MSE/S-MSE on eval_quick held-out trajectories x eval_quick samples) "
-                         "every this many iterations during training, logged and exported; 0 = off.", lo=0)
-    eval_quick: int = _f(32, "Held-out trajectories and samples of the quick evaluation during training.", lo=1)
-    eval_trajectories: int = _f(256, "Held-out expert trajectories used by R-MSE/S-MSE.", lo=1)
-    eval_samples: int = _f(256, "Reconstructions (R-MSE) and prior samples (S-MSE) per trajectory.", lo=1)
-    eval_deterministic: bool = _f(True, "Evaluate and generate with the policy mean (no action noise).")
+                         "every this many iterations during training, logged and exported; 0 = off.",
+                         lo=0, area="evaluation")
+    eval_quick: int = _f(32, "Held-out trajectories and samples of the quick evaluation during training.",
+                         lo=1, area="evaluation")
+    eval_trajectories: int = _f(256, "Held-out expert trajectories used by R-MSE/S-MSE.", lo=1, area="evaluation")
+    eval_samples: int = _f(256, "Reconstructions (R-MSE) and prior samples (S-MSE) per trajectory.",
+                           lo=1, area="evaluation")
+    eval_deterministic: bool = _f(True, "Evaluate and generate with the policy mean (no action noise).",
+                                  area="evaluation")
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -228,12 +265,25 @@ class TrainConfig:
         return self.actors * self.envs_per_actor * self.horizon
 
 
-def describe_keys() -> str:
-    """Human-readable list of every key with its default and doc (for ``--help``)."""
-    out = []
+def keys_by_area() -> dict[str, tuple[str, ...]]:
+    """Every config key under its area, areas in the order of :data:`AREAS`, keys in field order."""
+    grouped: dict[str, list[str]] = {area: [] for area in AREAS}
     for f in fields(TrainConfig):
-        out.append(f"  {f.name} = {f.default!r}\n      {f.metadata['doc']}")
-    return "\n".join(out)
+        grouped[f.metadata["area"]].append(f.name)
+    return {area: tuple(names) for area, names in grouped.items()}
+
+
+def describe_keys() -> str:
+    """Every key with its default and doc under a heading per area (the epilog of ``--help``)."""
+    by_name = {f.name: f for f in fields(TrainConfig)}
+    blocks = ["Grouped by area. Names are flat: a key may sit under any TOML table, or none."]
+    for area, names in keys_by_area().items():
+        lines = [f"[{area}] {AREA_TITLES[area]}"]
+        for name in names:
+            f = by_name[name]
+            lines.append(f"  {f.name} = {f.default!r}\n      {f.metadata['doc']}")
+        blocks.append("\n".join(lines))
+    return "\n\n".join(blocks)
 
 
 # ---------------------------------------------------------------------------------------------

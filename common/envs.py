@@ -232,40 +232,22 @@ class KinematicSpec:
         return np.where(tiny, e1, unit)
 
 
+def _direction_task(name: str, history: int, **values) -> KinematicSpec:
+    """A built-in task: unit-direction actions at speed 0.02 from a start near the origin."""
+    return KinematicSpec(name=name, dim=2, history=history, action_rule="direction", speed=0.02, max_action=1.0,
+                         start_center=(0.0, 0.0), **values)
+
+
 def circle_spec(history: int = 5) -> KinematicSpec:
     """The circle task: unit-direction actions, speed 0.02, box |x|, |y| < 1, 256 steps."""
-    return KinematicSpec(
-        name="circle",
-        dim=2,
-        history=history,
-        max_steps=256,
-        action_rule="direction",
-        speed=0.02,
-        max_action=1.0,
-        step_noise=0.0005,
-        start_noise=0.01,
-        start_center=(0.0, 0.0),
-        low=(-1.0, -1.0),
-        high=(1.0, 1.0),
-    )
+    return _direction_task("circle", history, max_steps=256, step_noise=0.0005, start_noise=0.01,
+                           low=(-1.0, -1.0), high=(1.0, 1.0))
 
 
 def traffic_spec(history: int = 5) -> KinematicSpec:
     """The traffic task: speed 0.02, box |x| < 1, |y| < 0.5, 80 steps."""
-    return KinematicSpec(
-        name="traffic",
-        dim=2,
-        history=history,
-        max_steps=80,
-        action_rule="direction",
-        speed=0.02,
-        max_action=1.0,
-        step_noise=0.001,
-        start_noise=0.008,
-        start_center=(0.0, 0.0),
-        low=(-1.0, -0.5),
-        high=(1.0, 0.5),
-    )
+    return _direction_task("traffic", history, max_steps=80, step_noise=0.001, start_noise=0.008,
+                           low=(-1.0, -0.5), high=(1.0, 0.5))
 
 
 def spec_by_name(name: str) -> KinematicSpec:

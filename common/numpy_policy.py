@@ -1,4 +1,4 @@
-"""Policy and encoder forward passes in numpy, from the weights :meth:`common.networks.Nets.actor_weights`
+"""Policy and encoder forward passes in numpy, from the weights :meth:`learner.algo.networks.Nets.actor_weights`
 publishes. Rollout actors use this so they never import torch (~275 MiB per process saved)."""
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ import tomllib
 
 import pytest
 
-from common.config import ConfigError, TrainConfig, describe_keys
+from common.config import AREA_TITLES, AREAS, ConfigError, TrainConfig, describe_keys, keys_by_area
 
 
 def names_key(exc_info, key):
@@ -49,6 +49,44 @@ def test_batch_size_and_describe_keys():
     text = describe_keys()
     for f in dataclasses.fields(TrainConfig):
         assert f"  {f.name} = " in text
+
+
+def test_every_key_has_exactly_one_area():
+    assert len(set(AREAS)) == len(AREAS) and set(AREA_TITLES) == set(AREAS)
+    names = [f.name for f in dataclasses.fields(TrainConfig)]
+    for f in dataclasses.fields(TrainConfig):
+        assert f.metadata.get("area") in AREAS, f.name
+    grouped = keys_by_area()
+    assert tuple(grouped) == AREAS
+    assert all(grouped[area] for area in AREAS)                      # no empty area
+    assert sorted(n for keys in grouped.values() for n in keys) == sorted(names)
+
+
+def test_describe_keys_lists_each_key_once_under_its_area_heading():
+    text = describe_keys()
+    headings = [line for line in text.splitlines() if line.startswith("[")]
+    assert headings == [f"[{area}] {AREA_TITLES[area]}" for area in AREAS]
+    area_of = {f.name: f.metadata["area"] for f in dataclasses.fields(TrainConfig)}
+    seen: dict[str, str] = {}
+    current = None
+    for line in text.splitlines():
+        if line.startswith("["):
+            current = line[1:line.index("]")]
+            continue
+        m = re.match(r"^  ([a-z_0-9]+) = ", line)
+        if m:
+            name = m.group(1)
+            assert name not in seen, f"{name} listed twice"
+            seen[name] = current
+    assert seen == area_of
+
+
+def test_area_is_required_and_checked():
+    from common.config import _f
+    with pytest.raises(TypeError):
+        _f(1, "doc")                                                  # no area
+    with pytest.raises(ValueError, match="area"):
+        _f(1, "doc", area="ppo")
 
 
 # ---------------------------------------------------------------------------- TOML loading

@@ -231,31 +231,37 @@ def test_value_loss_hand():
 
 
 def test_reward_at_zero_is_log2():
-    # D = sigmoid(0) = 0.5 -> -log(0.5 + 1e-8) = log 2 - log(1 + 2e-8) ~ log 2
-    r = reward_from_logits(t([0.0]))
-    close(r, [-math.log(0.5 + 1e-8)], tol=1e-12)
-    close(r, [math.log(2.0)], tol=1e-7)
+    # D = sigmoid(0) = 0.5 -> -log(1 - 0.5) = log 2
+    close(reward_from_logits(t([0.0])), [math.log(2.0)], tol=1e-12)
 
 
-def test_reward_large_negative_logit_is_about_zero():
-    # D ~ e^-40 -> -log(1 - e^-40 + 1e-8) ~ -1e-8
-    r = reward_from_logits(t([-40.0]))
-    assert abs(float(r)) < 1e-7
+def test_reward_large_negative_logit_is_about_zero_and_positive():
+    # D ~ e^-40 -> -log(1 - e^-40) ~ e^-40 ~ 4.2e-18
+    r = float(reward_from_logits(t([-40.0])))
+    assert 0.0 < r < 1e-17
 
 
-def test_reward_large_positive_logit_is_finite():
-    # float32: sigmoid(50) == 1 exactly -> -log(1e-8) = 8 log 10 ~ 18.42 (the 1e-8 guard)
-    r = reward_from_logits(torch.tensor([50.0]))
+def test_reward_is_finite_and_increasing_for_large_logits():
+    # float32: sigmoid(50) == 1 exactly, so -log(1 - D + 1e-8) would sit at 18.42 from here on;
+    # softplus keeps growing like the logit itself
+    xs = torch.tensor([20.0, 50.0, 100.0, 1e4, 1e30])
+    r = reward_from_logits(xs)
     assert torch.isfinite(r).all()
-    assert abs(float(r) - 8 * math.log(10.0)) < 1e-3
+    assert (r[1:] > r[:-1]).all()
+    torch.testing.assert_close(r, xs, rtol=1e-6, atol=0.0)
 
 
 def test_reward_matches_naive_reference_and_is_increasing():
     xs = [-6.0, -2.5, -0.3, 0.0, 0.4, 1.7, 5.0]
-    ref = [-math.log(1.0 - 1.0 / (1.0 + math.exp(-x)) + 1e-8) for x in xs]
+    ref = [-math.log(1.0 - 1.0 / (1.0 + math.exp(-x))) for x in xs]
     r = reward_from_logits(t(xs))
     close(r, ref, tol=1e-10)
     assert (r[1:] > r[:-1]).all()  # high logit = expert-like = high reward
+    # the paper's guarded form -log(1 - D + 1e-8) is smaller by log(1 + 1e-8 / (1 - D)) ~ 1e-8 / (1 - D)
+    for x, got in zip(xs, r.tolist()):
+        one_minus_d = 1.0 - 1.0 / (1.0 + math.exp(-x))
+        guarded = -math.log(one_minus_d + 1e-8)
+        assert got - guarded == pytest.approx(1e-8 / one_minus_d, rel=1e-3)
 
 
 # ============================================================================ discriminator_bce

@@ -2,7 +2,7 @@
 computed values (tests/test_losses.py).
 
 Sign convention: the discriminator's logit is high for EXPERT samples; D = sigmoid(logit) is
-the probability that (s, a) came from the expert. The policy reward is -log(1 - D + 1e-8).
+the probability that (s, a) came from the expert. The policy reward is -log(1 - D) = softplus(logit).
 """
 
 from __future__ import annotations
@@ -70,8 +70,13 @@ def value_loss(values: torch.Tensor, returns: torch.Tensor) -> torch.Tensor:
 
 
 def reward_from_logits(logits_expert_is_high: torch.Tensor) -> torch.Tensor:
-    """GAIL reward r = -log(1 - D + 1e-8), D = sigmoid(logit)."""
-    return -torch.log(1.0 - torch.sigmoid(logits_expert_is_high) + 1e-8)
+    """GAIL reward r = -log(1 - D), D = sigmoid(logit), computed as softplus(logit).
+
+    This is the paper's -log(1 - D + 1e-8) without the guard, larger by about 1e-8 / (1 - D)
+    (2e-8 at D = 0.5), and, unlike it, finite and still increasing for large logits: the guarded
+    form saturates at -log(1e-8) ~ 18.4 once D rounds to 1.
+    """
+    return F.softplus(logits_expert_is_high)
 
 
 def discriminator_bce(logits_expert: torch.Tensor, logits_policy: torch.Tensor

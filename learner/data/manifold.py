@@ -7,7 +7,8 @@ Clips are encoded (posterior means) into latent trajectories, cut into segments 
 The valid region of the manifold - where the imitation environment lets a point go - is the
 axis-aligned box spanned by the encoded training frames, widened on each side by
 ``motion_margin`` times its range. A generated point that leaves it would decode to a pose the
-data never produced, so the episode ends there (DESIGN.md's kinematic environment rule).
+data never produced, so an episode ends after the first step that puts any coordinate on or past
+an edge of the box (the kinematic environment's bounds, the same rule as for a user's own data).
 """
 
 from __future__ import annotations

@@ -1,10 +1,10 @@
 """``mmgail eval`` and ``mmgail generate``: R-MSE, S-MSE, mode coverage, latent silhouette, and
 the reconstruction / latent-space / interpolation figures.
 
-Protocol (DESIGN.md, "Evaluation"): positions are normalized per dimension by the min/max of the
-TRAINING expert demonstrations. The held-out set (same experts, another seed, or the held-out
-share of a user's file) is never seen by training. For each held-out trajectory, generated
-trajectories start from its first point; one that stops early is padded with its last point.
+Protocol: positions are normalized per dimension by the min/max of the TRAINING expert
+demonstrations. The held-out set (same experts, another seed, or the held-out share of a user's
+file) is never seen by training. For each held-out trajectory, generated trajectories start from
+its first point; one that stops early is padded with its last point.
 - R-MSE: ``eval_samples`` reconstructions per held-out trajectory with z ~ q(z | a random window
   of it); the closest one counts; averaged over trajectories.
 - S-MSE: ``eval_samples`` codes z ~ N(0, I), the same set for every held-out trajectory; the

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from contextlib import contextmanager
 from typing import Callable, Sequence
 
 import matplotlib
@@ -26,6 +27,7 @@ import numpy as np  # noqa: E402
 from matplotlib.cm import ScalarMappable  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
+from learner.eval.scores import as_trajectory_list  # noqa: E402
 
 __all__ = [
     "pca_2d",
@@ -106,30 +108,8 @@ def pca_2d(fit_points) -> PCA2D:
 
 
 def _traj_list(trajs, name: str, dim: int | None = None) -> list[np.ndarray]:
-    if isinstance(trajs, np.ndarray) and not (trajs.dtype == object and trajs.ndim == 1):
-        if trajs.ndim != 3:
-            raise ValueError(f"{name} must be a list of (T, d) arrays or a (N, T, d) array, got shape {trajs.shape}")
-        trajs = list(trajs)
-    try:
-        items = list(trajs)
-    except TypeError:
-        raise ValueError(f"{name} must be a list of (T, d) arrays") from None
-    if not items:
-        raise ValueError(f"{name} is empty")
-    out = []
-    for i, t in enumerate(items):
-        try:
-            arr = np.asarray(t, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{name}[{i}] is not a numeric array: {exc}") from None
-        if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
-            raise ValueError(f"{name}[{i}] must have shape (T, d) with T, d >= 1, got shape {arr.shape}")
-        if dim is None:
-            dim = arr.shape[1]
-        elif arr.shape[1] != dim:
-            raise ValueError(f"{name}[{i}] has shape {arr.shape}, expected {dim} dimensions")
-        out.append(arr)
-    return out
+    """Plots take what the scores take, except that a gap (NaN) in a trajectory is drawn as one."""
+    return as_trajectory_list(trajs, name, dim, finite=False)
 
 
 def _modes_array(modes, n: int, name: str = "modes") -> np.ndarray | None:
@@ -194,6 +174,19 @@ def _finish(ax, title: str, labels: tuple[str, str], equal: bool) -> None:
     ax.grid(True, alpha=0.25)
 
 
+@contextmanager
+def new_figure(path, *args, **subplots_kw):
+    """``plt.subplots(*args, **subplots_kw)`` for a ``with`` block: yields (fig, axes); the figure
+    is saved atomically to ``path`` when the block ends cleanly and closed either way."""
+    fig, axes = plt.subplots(*args, **subplots_kw)
+    try:
+        yield fig, axes
+    except BaseException:
+        plt.close(fig)
+        raise
+    _save(fig, path)
+
+
 def _save(fig, path) -> None:
     """Write ``fig`` as PNG to ``path`` atomically and close it."""
     path = os.fspath(path)
@@ -252,8 +245,7 @@ def plot_reconstructions(
     chosen.sort()
 
     xy, labels = _projector(g, project)
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
-    try:
+    with new_figure(path, figsize=(6.4, 5.2)) as (fig, ax):
         handles = [Line2D([], [], color="0.45", lw=0.9, ls="--", label="ground truth")]
         seen_modes = set()
         for i in chosen:
@@ -270,10 +262,6 @@ def plot_reconstructions(
                 handles.append(Line2D([], [], color=colour, lw=1.6, label=name))
         _finish(ax, title, labels, equal=g[0].shape[1] >= 2)
         ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.8)
-    except BaseException:
-        plt.close(fig)
-        raise
-    _save(fig, path)
 
 
 def plot_latent(
@@ -306,8 +294,7 @@ def plot_latent(
         rr = pca.explained_variance_ratio
         labels = (f"PC 1 ({100 * rr[0]:.0f}%)", f"PC 2 ({100 * rr[1]:.0f}%)")
 
-    fig, ax = plt.subplots(figsize=(6.0, 5.2))
-    try:
+    with new_figure(path, figsize=(6.0, 5.2)) as (fig, ax):
         size = 14 if z.shape[0] <= 2000 else 6
         if m is None:
             ax.scatter(x, y, s=size, color=_colour(0), alpha=0.7, linewidths=0, label="encoder mean")
@@ -322,10 +309,6 @@ def plot_latent(
         if k == 1:
             ax.set_yticks([])
         ax.legend(loc="best", fontsize=8, framealpha=0.8, markerscale=1.5)
-    except BaseException:
-        plt.close(fig)
-        raise
-    _save(fig, path)
 
 
 def _fmt_vec(v: np.ndarray, limit: int = 4) -> str:
@@ -373,8 +356,7 @@ def plot_interpolation(
     cmap = plt.get_cmap("viridis")
 
     xy, labels = _projector(t, project)
-    fig, ax = plt.subplots(figsize=(6.8, 5.2))
-    try:
+    with new_figure(path, figsize=(6.8, 5.2)) as (fig, ax):
         for traj, alpha in sorted(zip(t, a), key=lambda p: p[1]):
             x, y = xy(traj)
             ax.plot(x, y, color=cmap(norm(alpha)), lw=1.6)
@@ -392,10 +374,6 @@ def plot_interpolation(
         sm.set_array(a)
         cbar = fig.colorbar(sm, ax=ax)
         cbar.set_label("alpha (z1 -> z2)")
-    except BaseException:
-        plt.close(fig)
-        raise
-    _save(fig, path)
 
 
 def plot_generated(
@@ -420,8 +398,7 @@ def plot_generated(
         order.setdefault(lab, len(order))
 
     xy, ax_labels = _projector(t, project)
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
-    try:
+    with new_figure(path, figsize=(6.4, 5.2)) as (fig, ax):
         alpha = 0.9 if len(t) <= 50 else 0.5
         for traj, lab in zip(t, labels):
             x, y = xy(traj)
@@ -431,7 +408,3 @@ def plot_generated(
         handles = [Line2D([], [], color=_colour(i), lw=1.6, label=lab) for lab, i in order.items()]
         _finish(ax, title, ax_labels, equal=t[0].shape[1] >= 2)
         ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.8)
-    except BaseException:
-        plt.close(fig)
-        raise
-    _save(fig, path)

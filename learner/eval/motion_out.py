@@ -40,8 +40,7 @@ def plot_stick_strip(path, clips: Sequence[np.ndarray], labels: Sequence[str], *
                      title: str = "") -> None:
     """One column per clip, ``frames`` evenly spaced frames per column, side view (forward = right)."""
     n = len(clips)
-    fig, axes = plt.subplots(frames, n, figsize=(1.6 * n + 0.4, 2.2 * frames), squeeze=False)
-    try:
+    with figures.new_figure(path, frames, n, figsize=(1.6 * n + 0.4, 2.2 * frames), squeeze=False) as (fig, axes):
         for c, (poses, lab) in enumerate(zip(clips, labels)):
             pick = np.linspace(0, len(poses) - 1, frames + 2)[1:-1].round().astype(int)
             pos = forward_kinematics(np.asarray(poses)[pick], with_end_sites=True)
@@ -64,10 +63,6 @@ def plot_stick_strip(path, clips: Sequence[np.ndarray], labels: Sequence[str], *
         if title:
             fig.suptitle(title, fontsize=9)
         fig.tight_layout()
-    except BaseException:
-        plt.close(fig)
-        raise
-    figures._save(fig, path)
 
 
 def plot_manifold(path, generated: Sequence[np.ndarray], labels: Sequence[str], experts: Sequence[np.ndarray],
@@ -76,8 +71,7 @@ def plot_manifold(path, generated: Sequence[np.ndarray], labels: Sequence[str], 
     first two principal components (fitted on the experts)."""
     pca = figures.pca_2d(list(experts))
     r = pca.explained_variance_ratio
-    fig, ax = plt.subplots(figsize=(6.4, 5.2))
-    try:
+    with figures.new_figure(path, figsize=(6.4, 5.2)) as (fig, ax):
         for i, e in enumerate(experts):
             m = int(expert_modes[i]) if expert_modes is not None else 0
             xy = pca(e)
@@ -94,10 +88,6 @@ def plot_manifold(path, generated: Sequence[np.ndarray], labels: Sequence[str], 
         ax.set_ylabel(f"PC 2 ({100 * r[1]:.0f}%)")
         ax.grid(True, alpha=0.25)
         ax.legend(fontsize=7, loc="best", framealpha=0.8)
-    except BaseException:
-        plt.close(fig)
-        raise
-    figures._save(fig, path)
 
 
 def write_motion_outputs(task, positions: np.ndarray, z: np.ndarray, out: Path, *, title: str) -> dict:

@@ -58,8 +58,9 @@ def _check_finite(arr: np.ndarray, name: str) -> None:
         raise ValueError(f"{name} contains non-finite values (shape {arr.shape})")
 
 
-def _as_traj(x, name: str, dim: int | None = None) -> np.ndarray:
-    """Return ``x`` as a float64 ``(T, d)`` array with ``T >= 1``."""
+def _as_traj(x, name: str, dim: int | None = None, *, finite: bool = True) -> np.ndarray:
+    """Return ``x`` as a float64 ``(T, d)`` array with ``T >= 1`` (and finite values, unless
+    ``finite=False``)."""
     try:
         arr = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -70,12 +71,14 @@ def _as_traj(x, name: str, dim: int | None = None) -> np.ndarray:
         raise ValueError(f"{name} must have at least one point and one dimension, got shape {arr.shape}")
     if dim is not None and arr.shape[1] != dim:
         raise ValueError(f"{name} has {arr.shape[1]} dimensions, expected {dim} (shape {arr.shape})")
-    _check_finite(arr, name)
+    if finite:
+        _check_finite(arr, name)
     return arr
 
 
-def _as_traj_list(trajs, name: str, dim: int | None = None) -> list[np.ndarray]:
-    """Validate a non-empty sequence of ``(T_i, d)`` trajectories sharing ``d``."""
+def as_trajectory_list(trajs, name: str, dim: int | None = None, *, finite: bool = True) -> list[np.ndarray]:
+    """Validate a non-empty sequence of ``(T_i, d)`` trajectories sharing ``d`` (a list of arrays or
+    one ``(N, T, d)`` array); float64 copies. Errors name ``name`` and the offending shape."""
     if isinstance(trajs, np.ndarray) and not (trajs.dtype == object and trajs.ndim == 1):
         if trajs.ndim != 3:
             raise ValueError(f"{name} must be a sequence of (T, d) arrays or a (N, T, d) array, got shape {trajs.shape}")
@@ -89,7 +92,7 @@ def _as_traj_list(trajs, name: str, dim: int | None = None) -> list[np.ndarray]:
         raise ValueError(f"{name} is empty")
     out = []
     for i, t in enumerate(trajs):
-        arr = _as_traj(t, f"{name}[{i}]", dim)
+        arr = _as_traj(t, f"{name}[{i}]", dim, finite=finite)
         if dim is None:
             dim = arr.shape[1]
         out.append(arr)
@@ -121,7 +124,7 @@ def _aligned_stack(cands, length: int, dim: int, name: str) -> np.ndarray:
             raise ValueError(f"{name} has {arr.shape[2]} dimensions, expected {dim} (shape {arr.shape})")
         _check_finite(arr, name)
         return _batch_align(arr, length)
-    items = _as_traj_list(cands, name, dim)
+    items = as_trajectory_list(cands, name, dim)
     return np.stack([_batch_align(c[None], length)[0] for c in items])
 
 
@@ -147,7 +150,7 @@ def position_bounds(trajs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray
     ``trajs`` is a non-empty sequence of ``(T_i, d)`` arrays (or one
     ``(N, T, d)`` array).  Returns ``(low, high)``, each of shape ``(d,)``.
     """
-    items = _as_traj_list(trajs, "trajs")
+    items = as_trajectory_list(trajs, "trajs")
     low = np.min([t.min(axis=0) for t in items], axis=0)
     high = np.max([t.max(axis=0) for t in items], axis=0)
     return low, high
@@ -216,7 +219,7 @@ def min_mse_to_candidates(gt, cands) -> tuple[float, int]:
 
 
 def _mean_min_mse(gts, cand_sets, gts_name: str, cands_name: str) -> float:
-    g_list = _as_traj_list(gts, gts_name)
+    g_list = as_trajectory_list(gts, gts_name)
     try:
         n_sets = len(cand_sets)
     except TypeError:
@@ -260,7 +263,7 @@ class MinMseAccumulator:
     """
 
     def __init__(self, gts: Sequence[np.ndarray]):
-        self._gts = _as_traj_list(gts, "gts")
+        self._gts = as_trajectory_list(gts, "gts")
         self._dim = self._gts[0].shape[1]
         n = len(self._gts)
         self._best = np.full(n, np.inf)
@@ -308,7 +311,7 @@ class MinMseAccumulator:
                 raise ValueError(f"generated has {len(generated)} trajectories but gt_index has {idx.shape[0]} entries")
             if idx.shape[0] == 0:
                 return
-            items = _as_traj_list(generated, "generated", self._dim)
+            items = as_trajectory_list(generated, "generated", self._dim)
             gen = None
         if idx.shape[0] == 0:
             return
@@ -379,7 +382,7 @@ def nearest_mode(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], ref_
     the reference's length).  Ties go to the lowest reference index.
     Returns an ``(S,)`` integer array.
     """
-    ref_list = _as_traj_list(refs, "refs")
+    ref_list = as_trajectory_list(refs, "refs")
     dim = ref_list[0].shape[1]
     modes = np.asarray(ref_modes)
     if modes.ndim != 1 or modes.shape[0] != len(ref_list):
@@ -387,7 +390,7 @@ def nearest_mode(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], ref_
     if not np.issubdtype(modes.dtype, np.integer):
         raise ValueError(f"ref_modes must hold integers, got dtype {modes.dtype}")
 
-    sample_list = _as_traj_list(samples, "samples", dim)
+    sample_list = as_trajectory_list(samples, "samples", dim)
     n_s = len(sample_list)
 
     best = np.full(n_s, np.inf)

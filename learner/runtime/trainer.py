@@ -1,5 +1,6 @@
-"""``make_trainer``: the one place that picks how a config is trained. The CLI, ``reproduce`` and
-the benchmarks all come through here."""
+"""``make_trainer``: the one place that picks how a config is trained (the CLI and ``reproduce``
+come through here; ``mmgail bench e2e`` calls the Ray runtime directly, since that is what it
+measures)."""
 
 from __future__ import annotations
 
@@ -19,14 +20,12 @@ def make_trainer(cfg: TrainConfig, *, address: str | None = None) -> TrainFn:
     Behaviour-cloning models train offline (no actors); the adversarial ones on Ray (local mode
     without ``address``/``RAY_ADDRESS``) or, with ``runtime = "inline"``, in this process.
     """
-    if model_spec(cfg.model).trainer == "bc":
-        from learner.runtime.offline import train_offline
-        return train_offline
-    if cfg.runtime == "ray":
-        from learner.runtime.ray_service import train_ray
-        return partial(train_ray, address=address)
     from learner.runtime.inline import train_inline
-    return train_inline
+    from learner.runtime.offline import train_offline
+    from learner.runtime.ray_service import train_ray
+    by_trainer = {"bc": {"inline": train_offline, "ray": train_offline},
+                  "adversarial": {"inline": train_inline, "ray": partial(train_ray, address=address)}}
+    return by_trainer[model_spec(cfg.model).trainer][cfg.runtime]
 
 
 def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, address: str | None = None,

@@ -62,12 +62,18 @@ def cmd_train(args) -> int:
     return 0
 
 
-def cmd_eval(args) -> int:
-    from learner.eval.evaluate import evaluate_run, load_run
+def _open_run(args):
+    """The run directory named on the command line and its newest readable checkpoint."""
+    from learner.eval.evaluate import load_run
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: no such run directory")
-    run = load_run(run_dir)
+    return run_dir, load_run(run_dir)
+
+
+def cmd_eval(args) -> int:
+    from learner.eval.evaluate import evaluate_run
+    run_dir, run = _open_run(args)
     log = (lambda m: print(m, file=sys.stderr))
     result = evaluate_run(run, trajectories=args.trajectories, samples=args.samples, seed=args.seed,
                           figures_dir=None if args.no_figures else run_dir, log=log)
@@ -79,11 +85,8 @@ def cmd_eval(args) -> int:
 
 def cmd_generate(args) -> int:
     import numpy as np
-    from learner.eval.evaluate import generate, load_run
-    run_dir = Path(args.run_dir)
-    if not run_dir.is_dir():
-        raise UserError(f"{run_dir}: no such run directory")
-    run = load_run(run_dir)
+    from learner.eval.evaluate import generate
+    run_dir, run = _open_run(args)
     length = args.length
     if args.interpolate:
         if args.z is not None:

@@ -26,24 +26,6 @@ from learner.runtime.trainer import train
 MODELS = MODEL_NAMES
 ENCODER_MODELS = tuple(m for m in MODEL_NAMES if model_spec(m).has_encoder)
 LABELS = {m: model_spec(m).label for m in MODEL_NAMES}
-# the paper's Tables 1 and 2 (x 1e-3); model sizes in MB
-PAPER_R_MSE = {
-    "circle": {"cvae-bc": 54.252, "infogail": 2.628, "ours-no-sia": 67.075, "ours": 0.156},
-    "traffic": {"cvae-bc": 48.814, "infogail": 0.109, "ours-no-sia": 1.102, "ours": 0.040},
-    "motion": {"cvae-bc": 8.858, "infogail": 7.952, "ours-no-sia": 7.245, "ours": 5.481},
-}
-PAPER_S_MSE = {
-    "circle": {"bc": 41.856, "cvae-bc": 29.532, "gail": 22.142, "infogail": 0.699, "ours-no-sia": 66.970,
-               "ours": 0.076},
-    "traffic": {"bc": 0.243, "cvae-bc": 8.907, "gail": 0.544, "infogail": 0.077, "ours-no-sia": 2.679,
-                "ours": 0.046},
-    "motion": {"bc": 12.238, "cvae-bc": 9.429, "gail": 8.522, "infogail": 7.823, "ours-no-sia": 8.915,
-               "ours": 7.354},
-}
-PAPER_SIZE_MB = {"bc": 0.070, "cvae-bc": 1.625, "gail": 0.209, "infogail": 0.280, "ours-no-sia": 0.282,
-                 "ours": 0.282}
-
-
 def _trained_to(run_dir: Path) -> int:
     return max((checkpoint_iteration(p) for p in list_checkpoints(run_dir)), default=0)
 
@@ -98,9 +80,9 @@ def summarize(env: str, runs: dict[str, list[dict]]) -> dict:
                           "s_mse_x1e3_sd": ssd, "min_mode_share": cov, "min_mode_share_sd": covsd,
                           "silhouette": sil, "silhouette_sd": silsd,
                           "model_size_mb": rs[0].get("model_size_mb") if rs else None,
-                          "paper_r_mse_x1e3": PAPER_R_MSE.get(env, {}).get(model),
-                          "paper_s_mse_x1e3": PAPER_S_MSE.get(env, {}).get(model),
-                          "paper_model_size_mb": PAPER_SIZE_MB.get(model)}
+                          "paper_r_mse_x1e3": model_spec(model).paper("r_mse", env),
+                          "paper_s_mse_x1e3": model_spec(model).paper("s_mse", env),
+                          "paper_model_size_mb": model_spec(model).paper_size_mb}
     return summary
 
 

@@ -1,0 +1,226 @@
+"""Invariants of the learner's structure that the README states: the model registry, the batched
+joint step, gradients of the PPO term into the encoder, and the direction of imports."""
+
+from __future__ import annotations
+
+import ast
+import copy
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from common.config import TrainConfig
+from common.expert_arrays import build_expert_arrays
+from common.gaussian import reparameterize
+from common.models import MODEL_NAMES, REGISTRY, model_spec
+from learner.algo import losses
+from learner.algo.learner import Learner
+from learner.data.task import load_task
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = dict(env="circle", demos_per_mode=8, actors=2, horizon=16, minibatch=16, disc_minibatch=32,
+             vae_windows=4, vae_steps=3, sia_pairs=6, eval_trajectories=3, eval_samples=2, metrics_port=-1)
+
+
+def _learner(model: str = "ours", **over) -> Learner:
+    cfg = TrainConfig(**{**SMALL, "model": model, **over})
+    task = load_task(cfg)
+    expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
+    return Learner(cfg, task.spec, expert)
+
+
+def _ppo_minibatch(learner: Learner, n: int = 12, seed: int = 3):
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, learner.expert.num_windows, size=n)
+    windows = torch.from_numpy(learner.expert.window_features(idx))
+    eps = torch.from_numpy(rng.standard_normal((n, learner.cfg.latent_dim)).astype(np.float32))
+    obs = torch.from_numpy(learner.expert.states[rng.integers(0, len(learner.expert.states), size=n)])
+    acts = torch.from_numpy(rng.standard_normal((n, learner.spec.act_dim)).astype(np.float32))
+    return windows, eps, obs, acts
+
+
+def _grads(learner: Learner) -> dict[str, torch.Tensor]:
+    return {k: (p.grad.clone() if p.grad is not None else torch.zeros_like(p))
+            for k, p in learner.nets.named_parameters()}
+
+
+def test_batched_joint_step_equals_separate_passes():
+    """The joint step's single encoder pass and single policy pass, split by name, give the same
+    loss and gradients as one pass per user computed by hand from the same draws."""
+    learner = _learner("ours")
+    nets, cfg = learner.nets, learner.cfg
+    windows, eps, obs, acts = _ppo_minibatch(learner)
+    np_state, gen_state = copy.deepcopy(learner.rng.bit_generator.state), learner.gen.get_state()
+
+    def surrogate(z, mean):       # any differentiable use of the PPO rows' codes and means
+        return (mean * torch.linspace(-1, 1, mean.shape[-1])).sum() + 0.1 * z.pow(2).sum()
+
+    rep, stats, z, mean = learner.joint_forward((windows, eps, obs))
+    total_batched = rep + surrogate(z, mean)
+    nets.zero_grad(set_to_none=True)
+    total_batched.backward()
+    g_batched = _grads(learner)
+
+    # the same draws again, each network pass on its own
+    learner.rng.bit_generator.state = np_state
+    learner.gen.set_state(gen_state)
+    vidx, rows = learner.sampler.trajectory_steps(cfg.vae_windows, cfg.vae_steps)
+    i1, i2, y = learner.sampler.pairs(cfg.sia_pairs)
+    S, A = torch.from_numpy(learner.expert.states), torch.from_numpy(learner.expert.actions)
+    feats = lambda idx: torch.from_numpy(learner.expert.window_features(idx))  # noqa: E731
+    mu_p, lv_p = nets.encoder(windows)
+    z_sep = reparameterize(mu_p, lv_p, eps)
+    mean_sep = nets.policy.normalized_mean(obs, z_sep)
+    vmu, vlv = nets.encoder(feats(vidx))
+    vz = reparameterize(vmu, vlv, torch.randn(vmu.shape, generator=learner.gen))
+    flat = torch.from_numpy(rows.reshape(-1))
+    vmean = nets.policy.normalized_mean(S[flat], vz.repeat_interleave(rows.shape[1], dim=0))
+    logp = losses.gaussian_log_prob(nets.policy.act_norm(A[flat]), vmean, nets.policy.clamped_log_std())
+    cvae, _ = losses.cvae_loss(logp.view(rows.shape), vmu, vlv, cfg.kl_coef)
+    m1, _ = nets.encoder(feats(i1))
+    m2, _ = nets.encoder(feats(i2))
+    sia = losses.contrastive_loss(m1, m2, torch.from_numpy(y), cfg.sia_margin)
+    total_sep = cfg.vae_coef * cvae + cfg.sia_coef * sia + surrogate(z_sep, mean_sep)
+    nets.zero_grad(set_to_none=True)
+    total_sep.backward()
+    g_sep = _grads(learner)
+
+    assert set(stats) == {"loss/cvae_nll", "loss/cvae_kl", "loss/contrastive"}
+    torch.testing.assert_close(total_batched, total_sep, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(z, z_sep, rtol=1e-6, atol=1e-6)
+    for k in g_sep:
+        torch.testing.assert_close(g_batched[k], g_sep[k], rtol=1e-6, atol=1e-6, msg=lambda m, k=k: f"{k}: {m}")
+    assert any(g.abs().sum() > 0 for k, g in g_sep.items() if k.startswith("encoder."))
+
+
+def _ppo_only_encoder_grad(model: str) -> float:
+    """Gradient norm reaching the window encoder from the PPO surrogate alone (terms off)."""
+    learner = _learner(model, vae_coef=0.0, sia_coef=0.0, info_coef=0.0)
+    assert learner.terms == ()
+    windows, eps, obs, acts = _ppo_minibatch(learner)
+    rep, stats, z, mean = learner.joint_forward((windows, eps, obs))
+    assert stats == {} and float(rep) == 0.0
+    log_std = learner.nets.policy.clamped_log_std()
+    logp_new = losses.gaussian_log_prob(learner.nets.policy.act_norm(acts), mean, log_std)
+    adv = torch.linspace(-1.0, 1.0, len(acts))
+    pg, _ = losses.ppo_clip_loss(logp_new, logp_new.detach() - 0.05, adv, 0.2)
+    learner.nets.zero_grad(set_to_none=True)
+    pg.backward()
+    return float(sum(p.grad.norm() for p in learner.nets.encoder.parameters() if p.grad is not None))
+
+
+def test_ppo_term_trains_the_encoder_when_codes_come_from_it():
+    assert _ppo_only_encoder_grad("ours") > 0.0
+    # control: with codes from the prior the encoder is not in the PPO graph at all
+    assert _ppo_only_encoder_grad("gail") == 0.0
+
+
+def test_reward_through_the_discriminator_is_finite_and_increasing_in_the_logit():
+    learner = _learner("ours")
+    logits = torch.tensor([-1e4, -30.0, 0.0, 30.0, 60.0, 1e4])
+    r = losses.reward_from_logits(logits)
+    assert torch.isfinite(r).all() and (r[1:] > r[:-1]).all()
+    # and the reward parts of the registry use it: gail_reward == softplus(D's logit)
+    from learner.algo.adversarial import RewardInputs
+    n = 5
+    obs = torch.from_numpy(learner.expert.states[:n])
+    act = torch.from_numpy(learner.expert.actions[:n])
+    z = torch.zeros(n, learner.cfg.latent_dim)
+    with torch.no_grad():
+        got, _ = learner.reward(learner.nets, RewardInputs(obs=obs, actions=act, z=z, disc_z=z,
+                                                           policy_windows=lambda: None))
+        lg, _ = learner.nets.disc.logits_expert_is_high(obs, act, z, sample=False)
+    torch.testing.assert_close(got, torch.nn.functional.softplus(lg))
+
+
+@pytest.mark.parametrize("model", MODEL_NAMES)
+def test_every_registry_entry_builds_trains_one_step_and_checkpoints(model, tmp_path):
+    from learner.eval.evaluate import load_run
+    from learner.runtime.trainer import train
+    spec = model_spec(model)
+    cfg = TrainConfig(**{**SMALL, "model": model, "runtime": "inline", "iterations": 1, "bc_iterations": 1,
+                         "cvae_bc_iterations": 1, "checkpoint_every": 1})
+    assert cfg.total_iterations == 1
+    metrics = train(cfg, tmp_path / model, log=lambda m: None)
+    assert metrics["iteration"] == 1 and np.isfinite(metrics["loss/total"])
+    run = load_run(tmp_path / model)
+    assert run.iteration == 1 and run.nets.spec is spec
+    for name in spec.extra_nets:
+        assert any(k.startswith(f"{name}.") for k in run.nets.state_dict())
+    assert set(run.nets.used_modules()) == set(spec.trained)
+    for term in spec.joint_terms:
+        assert any(k.startswith("loss/") for k in metrics), term
+
+
+def test_registry_entries_are_consistent():
+    for name, spec in REGISTRY.items():
+        assert spec.name == name
+        assert set(spec.joint_params) | set(spec.bc_params) <= {"policy", "encoder"} | set(spec.extra_nets)
+        assert set(spec.trained) <= {"policy", "value", "disc", "encoder"} | set(spec.extra_nets)
+        assert (spec.trainer == "bc") == (spec.bc_objective is not None)
+        assert spec.has_encoder == (spec.codes is not None)
+
+
+def _imports(path: Path) -> set[str]:
+    tree = ast.parse(path.read_text())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            out.add(node.module)
+    return out
+
+
+LAYERS = ["common", "actors", "learner.algo", "learner.data", "learner.eval", "learner.runtime", "learner.tools"]
+
+
+def _layer(module: str) -> int | None:
+    for i in range(len(LAYERS) - 1, -1, -1):
+        if module == LAYERS[i] or module.startswith(LAYERS[i] + "."):
+            return i
+    return None
+
+
+def test_imports_point_only_downwards():
+    """common <- actors; common <- learner.algo <- data <- eval <- runtime <- tools; actors never
+    import the learner, and the learner's layers never import a layer above them."""
+    bad = []
+    for path in list(ROOT.glob("common/*.py")) + list(ROOT.glob("actors/*.py")) + list(ROOT.glob("learner/**/*.py")):
+        mod = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+        own = _layer(mod)
+        for imp in _imports(path):
+            layer = _layer(imp)
+            if layer is None:
+                continue
+            if LAYERS[own] == "actors" and imp.startswith("learner"):
+                bad.append((mod, imp))
+            elif LAYERS[own] == "common" and layer > 0:
+                bad.append((mod, imp))
+            elif own >= 2 and (layer > own or LAYERS[layer] == "actors" and LAYERS[own] not in ("learner.runtime", "learner.tools")):
+                bad.append((mod, imp))
+    assert bad == []
+
+
+def _model_branches(path: Path) -> list[str]:
+    """Comparisons of a ``.model`` / ``model`` value with string constants (a model-name branch)."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if not isinstance(node, ast.Compare):
+            continue
+        sides = [node.left, *node.comparators]
+        names = [s for s in sides if (isinstance(s, ast.Attribute) and s.attr == "model")
+                 or (isinstance(s, ast.Name) and s.id == "model")]
+        consts = [s for s in sides if isinstance(s, ast.Constant) and isinstance(s.value, str)
+                  or isinstance(s, (ast.Tuple, ast.List, ast.Set))]
+        if names and consts:
+            found.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    return found
+
+
+def test_no_model_name_branches_outside_the_registry():
+    found = [b for p in list(ROOT.glob("learner/**/*.py")) + list(ROOT.glob("actors/*.py"))
+             + [q for q in ROOT.glob("common/*.py") if q.name != "models.py"] for b in _model_branches(p)]
+    assert found == []
