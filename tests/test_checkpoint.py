@@ -1,4 +1,4 @@
-"""learner/checkpoint.py: atomic keep-last-N checkpoints, fallback past broken files."""
+"""learner/data/checkpoint.py: atomic keep-last-N checkpoints, fallback past broken files."""
 
 import json
 import os

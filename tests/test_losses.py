@@ -1,4 +1,4 @@
-"""learner/losses.py against values worked out by hand (arithmetic in the comments) or against
+"""learner/algo/losses.py against values worked out by hand (arithmetic in the comments) or against
 naive references written here with plain Python loops and ``math``."""
 
 import math

@@ -270,3 +270,31 @@ def test_busy_metrics_port_is_a_clear_error_before_ray_starts(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert f"127.0.0.1:{port}" in err and "--metrics-port" in err and "Traceback" not in err
+
+
+def test_a_start_up_failure_after_the_stream_and_metrics_started_leaks_neither(ray_cluster, tmp_path, monkeypatch):
+    import socket as _socket
+
+    import learner.runtime.ray_service as rs
+    opened = []
+    real_stream = rs.TrajectoryStream
+
+    class Recording(real_stream):
+        def __enter__(self):
+            opened.append(super().__enter__())
+            return opened[-1]
+
+    def broken_fleet(*a, **k):
+        raise RuntimeError("no actors today")
+
+    monkeypatch.setattr(rs, "TrajectoryStream", Recording)
+    monkeypatch.setattr(rs, "Fleet", broken_fleet)
+    with _socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with pytest.raises(RuntimeError, match="no actors today"):
+        rs.train_ray(tiny(metrics_port=port), tmp_path / "run", log=lambda m: None)
+    assert len(opened) == 1 and opened[0]._sock is None and opened[0]._ctx is None
+    with _socket.socket() as again:      # the metrics server let its port go
+        again.bind(("127.0.0.1", port))
+    assert ray_cluster.is_initialized()  # a cluster it did not start is left running

@@ -20,7 +20,7 @@ MOTION_TASK = "motion"
 @dataclass(frozen=True)
 class MotionInfo:
     """What the motion task adds: how trajectory points become poses again."""
-    manifold: object | None          # learner.manifold.MotionVAE, or None without the manifold
+    manifold: object | None          # learner.data.manifold.MotionVAE, or None without the manifold
     fps: float
     manifold_stats: dict = field(default_factory=dict)
 

@@ -1,0 +1,116 @@
+"""The learner's trajectory stream without Ray: bind, receive with validation, one reject counter,
+sync/async collection against a fake fleet, and closing on every path."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from types import SimpleNamespace
+
+import pytest
+import zmq
+
+from common.wire import encode_rollout
+from learner.runtime.stream import STREAM_REJECT_REASONS, TrajectoryStream, collect_async, collect_sync
+from tests.test_wire import SPEC, make_rollout
+
+
+def _push(endpoint: str, *messages: bytes) -> None:
+    ctx = zmq.Context()
+    s = ctx.socket(zmq.PUSH)
+    s.setsockopt(zmq.LINGER, 2000)
+    s.connect(endpoint)
+    for m in messages:
+        s.send(m)
+    s.close()
+    ctx.term()
+
+
+def _receive_all(stream: TrajectoryStream, n: int, version: int = 6, budget_s: float = 5.0) -> list:
+    got, t0 = [], time.monotonic()
+    while len(got) + stream.rejects.total < n and time.monotonic() - t0 < budget_s:
+        got += stream.receive(50, current_version=version)
+    return got
+
+
+def test_receive_validates_and_counts_rejects_through_one_counter():
+    seen = []
+    with TrajectoryStream(wire=SPEC, bind_address="127.0.0.1", curve=False, hwm=16, on_reject=seen.append) as st:
+        assert st.endpoint.startswith("tcp://127.0.0.1:") and st.client_keys is None
+        _push(st.endpoint, encode_rollout(make_rollout(actor=1)), b"\x00not msgpack", encode_rollout(make_rollout(actor=2)))
+        got = _receive_all(st, 3)
+        assert sorted(r.actor for r in got) == [1, 2]
+        counts = st.rejects.counts()
+        assert counts["garbage"] == 1 and sum(counts.values()) == 1 and seen == ["garbage"]
+        st.reject("stale")
+        assert st.rejects.counts()["stale"] == 1 and seen[-1] == "stale"
+        assert set(counts) == set(STREAM_REJECT_REASONS)
+    assert st._sock is None and st._ctx is None
+
+
+def test_a_failed_bind_leaves_nothing_open():
+    st = TrajectoryStream(wire=SPEC, bind_address="256.0.0.1", curve=False, hwm=4)
+    with pytest.raises(zmq.ZMQError):
+        st.__enter__()
+    assert st._sock is None and st._ctx is None
+
+
+def test_curve_stream_hands_out_client_keys_and_accepts_the_run_client():
+    if not zmq.has("curve"):
+        pytest.skip("libzmq without CURVE")
+    with TrajectoryStream(wire=SPEC, bind_address="127.0.0.1", curve=True, hwm=4) as st:
+        keys = st.client_keys
+        ctx = zmq.Context()
+        s = ctx.socket(zmq.PUSH)
+        s.curve_secretkey, s.curve_publickey, s.curve_serverkey = (keys["client_secret"], keys["client_public"],
+                                                                   keys["server_public"])
+        s.setsockopt(zmq.LINGER, 2000)
+        s.connect(st.endpoint)
+        s.send(encode_rollout(make_rollout(actor=0)))
+        got = _receive_all(st, 1)
+        s.close()
+        ctx.term()
+        assert [r.actor for r in got] == [0]
+
+
+class FakeFleet:
+    """Submitting a rollout call makes the 'actor' push its rollout to the stream at once."""
+
+    def __init__(self, endpoint: str, duplicate_of: int | None = None) -> None:
+        self.endpoint, self.calls, self.duplicate_of = endpoint, [], duplicate_of
+        self.ray = SimpleNamespace()
+
+    def submit(self, i, weights_ref, version, seed_words) -> None:
+        self.calls.append((i, version, seed_words))
+        msgs = [encode_rollout(make_rollout(actor=i, version=version))]
+        if i == self.duplicate_of:
+            msgs.append(msgs[0])
+        _push(self.endpoint, *msgs)
+
+    def poll(self):
+        return [], []
+
+    def busy(self, i: int) -> bool:
+        return False
+
+
+def test_collect_sync_takes_one_rollout_per_actor_in_actor_order_and_counts_duplicates():
+    cfg = SimpleNamespace(actors=3, max_policy_lag=2)
+    stop = SimpleNamespace(set=False)
+    with TrajectoryStream(wire=SPEC, bind_address="127.0.0.1", curve=False, hwm=16) as st:
+        fleet = FakeFleet(st.endpoint, duplicate_of=1)
+        batch = collect_sync(fleet, st, None, 6, cfg, stop, lambda v, i: [v, i])
+        assert [r.actor for r in batch] == [0, 1, 2]
+        assert [c[2] for c in fleet.calls] == [[6, 0], [6, 1], [6, 2]]
+        # actor 1's second message came before actor 2's (one PUSH socket per call, in order)
+        assert st.rejects.counts()["stale"] == 1
+
+
+def test_collect_async_returns_none_when_stopped_and_keeps_pending():
+    cfg = SimpleNamespace(actors=2, max_policy_lag=1)
+    with TrajectoryStream(wire=SPEC, bind_address="127.0.0.1", curve=False, hwm=16) as st:
+        fleet = FakeFleet(st.endpoint)
+        pending: deque = deque()
+        batch = collect_async(fleet, st, pending, None, 6, cfg, SimpleNamespace(set=False))
+        assert len(batch) == 2 and {r.version for r in batch} == {6}
+        assert collect_async(fleet, st, pending, None, 6, cfg, SimpleNamespace(set=True)) is None
