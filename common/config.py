@@ -160,8 +160,10 @@ class TrainConfig:
     # --- runtime ------------------------------------------------------------------------
     runtime: str = _f("ray", "Runtime: 'ray' (distributed actor-learner; local mode when no cluster address) or 'inline' (one process, for debugging).",
                       choices=("inline", "ray"), area="runtime")
-    mode: str = _f("sync", "Ray runtime: 'sync' (exact on-policy PPO, reproducible) or 'async' (overlap rollouts "
-                   "with updates).", choices=("sync", "async"), area="runtime")
+    mode: str = _f("sync", "Ray runtime: 'sync' (exact on-policy PPO, reproducible), 'pipelined' (actors roll out "
+                   "with version v while the learner builds v+1 from the rollouts of v-1: overlapped and still "
+                   "reproducible) or 'async' (overlap with a bounded, variable lag; not reproducible).",
+                   choices=("sync", "pipelined", "async"), area="runtime")
     max_policy_lag: int = _f(2, "async: rollouts more than this many versions behind are dropped (and counted).",
                              lo=0, area="runtime")
     metrics_port: int = _f(9400, "Prometheus /metrics port of the learner (0 = pick a free one, -1 = off).",
@@ -179,6 +181,10 @@ class TrainConfig:
                                lo=0, hi=64, area="runtime")
     ray_num_cpus: int = _f(2, "CPUs of the single-node Ray that local mode starts.", lo=1, hi=4096, area="runtime")
     torch_threads: int = _f(1, "torch intra-op threads of the learner.", lo=1, hi=256, area="runtime")
+    compile: str = _f("auto", "Compile the learner's joint and discriminator steps with torch.compile: 'on', 'off', "
+                      "or 'auto' (on for runs of 500 or more iterations; compiling costs ~30 s once per process "
+                      "and about halves an update on a CPU). Same losses either way; a failed compile falls back.",
+                      choices=("auto", "on", "off"), area="runtime")
     checkpoint_every: int = _f(100, "Write a checkpoint every this many iterations.", lo=1, area="runtime")
     keep_checkpoints: int = _f(3, "Checkpoints kept in the run directory.", lo=1, area="runtime")
     log_every: int = _f(10, "Print a progress line every this many iterations.", lo=1, area="runtime")

@@ -4,7 +4,6 @@ joint step, gradients of the PPO term into the encoder, and the direction of imp
 from __future__ import annotations
 
 import ast
-import copy
 from pathlib import Path
 
 import numpy as np
@@ -52,36 +51,34 @@ def test_batched_joint_step_equals_separate_passes():
     learner = _learner("ours")
     nets, cfg = learner.nets, learner.cfg
     windows, eps, obs, acts = _ppo_minibatch(learner)
-    np_state, gen_state = copy.deepcopy(learner.rng.bit_generator.state), learner.gen.get_state()
+    draws = learner.draw_joint(1)[0]
+    assert set(draws) == {"cvae", "contrastive"}
 
     def surrogate(z, mean):       # any differentiable use of the PPO rows' codes and means
         return (mean * torch.linspace(-1, 1, mean.shape[-1])).sum() + 0.1 * z.pow(2).sum()
 
-    rep, stats, z, mean = learner.joint_forward((windows, eps, obs))
+    rep, stats, z, mean = learner.joint_forward(draws, {"windows": windows, "eps": eps, "obs": obs})
     total_batched = rep + surrogate(z, mean)
     nets.zero_grad(set_to_none=True)
     total_batched.backward()
     g_batched = _grads(learner)
 
-    # the same draws again, each network pass on its own
-    learner.rng.bit_generator.state = np_state
-    learner.gen.set_state(gen_state)
-    vidx, rows = learner.sampler.trajectory_steps(cfg.vae_windows, cfg.vae_steps)
-    i1, i2, y = learner.sampler.pairs(cfg.sia_pairs)
+    # the same draws, each network pass on its own
     S, A = torch.from_numpy(learner.expert.states), torch.from_numpy(learner.expert.actions)
-    feats = lambda idx: torch.from_numpy(learner.expert.window_features(idx))  # noqa: E731
+    cv, co = draws["cvae"], draws["contrastive"]
     mu_p, lv_p = nets.encoder(windows)
     z_sep = reparameterize(mu_p, lv_p, eps)
     mean_sep = nets.policy.normalized_mean(obs, z_sep)
-    vmu, vlv = nets.encoder(feats(vidx))
-    vz = reparameterize(vmu, vlv, torch.randn(vmu.shape, generator=learner.gen))
-    flat = torch.from_numpy(rows.reshape(-1))
+    vmu, vlv = nets.encoder(cv["windows"])
+    vz = reparameterize(vmu, vlv, cv["noise"])
+    rows = cv["rows"]
+    flat = rows.reshape(-1)
     vmean = nets.policy.normalized_mean(S[flat], vz.repeat_interleave(rows.shape[1], dim=0))
     logp = losses.gaussian_log_prob(nets.policy.act_norm(A[flat]), vmean, nets.policy.clamped_log_std())
     cvae, _ = losses.cvae_loss(logp.view(rows.shape), vmu, vlv, cfg.kl_coef)
-    m1, _ = nets.encoder(feats(i1))
-    m2, _ = nets.encoder(feats(i2))
-    sia = losses.contrastive_loss(m1, m2, torch.from_numpy(y), cfg.sia_margin)
+    m1, _ = nets.encoder(co["windows"][:cfg.sia_pairs])
+    m2, _ = nets.encoder(co["windows"][cfg.sia_pairs:])
+    sia = losses.contrastive_loss(m1, m2, co["y"], cfg.sia_margin)
     total_sep = cfg.vae_coef * cvae + cfg.sia_coef * sia + surrogate(z_sep, mean_sep)
     nets.zero_grad(set_to_none=True)
     total_sep.backward()
@@ -100,7 +97,8 @@ def _ppo_only_encoder_grad(model: str) -> float:
     learner = _learner(model, vae_coef=0.0, sia_coef=0.0, info_coef=0.0)
     assert learner.terms == ()
     windows, eps, obs, acts = _ppo_minibatch(learner)
-    rep, stats, z, mean = learner.joint_forward((windows, eps, obs))
+    assert learner.draw_joint(1) == [{}]
+    rep, stats, z, mean = learner.joint_forward({}, {"windows": windows, "eps": eps, "obs": obs})
     assert stats == {} and float(rep) == 0.0
     log_std = learner.nets.policy.clamped_log_std()
     logp_new = losses.gaussian_log_prob(learner.nets.policy.act_norm(acts), mean, log_std)
@@ -224,3 +222,77 @@ def test_no_model_name_branches_outside_the_registry():
     found = [b for p in list(ROOT.glob("learner/**/*.py")) + list(ROOT.glob("actors/*.py"))
              + [q for q in ROOT.glob("common/*.py") if q.name != "models.py"] for b in _model_branches(p)]
     assert found == []
+
+
+def _fixed_minibatch(learner: Learner, n: int = 16):
+    windows, eps, obs, acts = _ppo_minibatch(learner, n)
+    g = torch.Generator().manual_seed(5)
+    return {"windows": windows, "eps": eps, "obs": obs, "actions": acts,
+            "logp_old": torch.randn(n, generator=g), "adv": torch.randn(n, generator=g),
+            "returns": torch.randn(n, generator=g)}
+
+
+def test_fused_steps_equal_the_plain_ones():
+    """torch.compile'd joint and discriminator steps: same losses and gradients (1e-5) on a fixed
+    batch as the plain functions, and no silent fallback to the plain path."""
+    from learner.algo.fused import Fused
+    learner = _learner("ours")
+    nets = learner.nets
+    draws, mb = learner.draw_joint(1)[0], _fixed_minibatch(learner)
+    n = 16
+    g = torch.Generator().manual_seed(9)
+    expert = {"obs": mb["obs"], "actions": mb["actions"], "z": torch.randn(n, 2, generator=g),
+              "noise": torch.randn(n, learner.cfg.vail_dim, generator=g)}
+    policy = {"obs": mb["obs"].flip(0), "actions": mb["actions"] * 0.5, "z": torch.randn(n, 2, generator=g),
+              "noise": torch.randn(n, learner.cfg.vail_dim, generator=g)}
+    beta = torch.tensor(0.3, dtype=torch.float64)
+
+    def run(joint, disc):
+        nets.zero_grad(set_to_none=True)
+        total, st = joint(draws, mb)
+        total.backward()
+        d_loss, kl, dst = disc(expert, policy, beta)
+        d_loss.backward()
+        return total.detach(), d_loss.detach(), {k: float(v) for k, v in {**st, **dst}.items()}, _grads(learner)
+
+    plain = run(learner.minibatch_loss, learner.disc_loss)
+    fj, fd = Fused(learner.minibatch_loss, "joint step"), Fused(learner.disc_loss, "discriminator step")
+    fused = run(fj, fd)
+    assert fj.failed is None and fd.failed is None, (fj.failed, fd.failed)
+    torch.testing.assert_close(fused[0], plain[0], rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(fused[1], plain[1], rtol=1e-5, atol=1e-5)
+    assert fused[2] == pytest.approx(plain[2], rel=1e-5, abs=1e-5)
+    for k, gp in plain[3].items():
+        torch.testing.assert_close(fused[3][k], gp, rtol=1e-5, atol=1e-5, msg=lambda m, k=k: f"{k}: {m}")
+
+
+def test_a_failing_compiler_falls_back_to_the_plain_step(monkeypatch):
+    from learner.algo import fused as fz
+
+    def broken(*a, **k):
+        raise RuntimeError("no compiler here")
+
+    monkeypatch.setattr(torch, "compile", broken)
+    said = []
+    f = fz.Fused(lambda x: x * 2, "test step", log=said.append)
+    assert float(f(torch.tensor(3.0))) == 6.0 and float(f(torch.tensor(4.0))) == 8.0
+    assert f.failed and len(said) == 1 and "no compiler here" in said[0]
+    assert fz.should_compile("auto", 499) is False and fz.should_compile("auto", 500) is True
+    assert fz.should_compile("on", 1) is True and fz.should_compile("off", 10**6) is False
+
+
+def test_grouped_clip_equals_clip_grad_norm_per_group():
+    from learner.algo.learner import _clip_grads
+    torch.manual_seed(0)
+    groups = [[torch.nn.Parameter(torch.randn(5, 3)) for _ in range(3)], [torch.nn.Parameter(torch.randn(4))]]
+    ref = [[torch.nn.Parameter(p.detach().clone()) for p in g] for g in groups]
+    for g, r in zip(groups, ref):
+        for p, q in zip(g, r):
+            p.grad = torch.randn_like(p) * 3
+            q.grad = p.grad.clone()
+    got = _clip_grads(groups, 0.5)
+    for g, r, norm in zip(groups, ref, got):
+        torch.testing.assert_close(norm, torch.nn.utils.clip_grad_norm_(r, 0.5))
+        for p, q in zip(g, r):
+            torch.testing.assert_close(p.grad, q.grad)
+    assert float(got[0]) > 0.5     # it did have to clip

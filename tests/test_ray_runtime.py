@@ -141,16 +141,20 @@ def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
         assert m.get(f"stream/rejected/{reason}", 0) >= 1, (reason, {k: v for k, v in m.items() if "rejected" in k})
 
 
-def test_sync_mode_is_reproducible(ray_cluster, tmp_path):
+@pytest.mark.parametrize("mode", ["sync", "pipelined"])
+def test_mode_is_reproducible(ray_cluster, tmp_path, mode):
     from learner.data.checkpoint import load_latest
     from learner.runtime.ray_service import train_ray
-    states = []
+    states, lags = [], []
     for name in ("a", "b"):
-        train_ray(tiny(iterations=3), tmp_path / name, log=lambda s: None)
+        train_ray(tiny(iterations=3, mode=mode), tmp_path / name, log=lambda s: None,
+                  on_iteration=lambda it, m: lags.append(m["policy/lag"]))
         states.append(load_latest(tmp_path / name)[1]["learner"]["nets"])
     assert states[0].keys() == states[1].keys()
     for k in states[0]:
         assert torch.equal(states[0][k], states[1][k]), k
+    # sync is on-policy; pipelined learns from the round before, one version behind after the first
+    assert lags == ([0.0] * 6 if mode == "sync" else [0.0, 1.0, 1.0] * 2)
 
 
 def test_sigkill_then_resume_continues_iteration_count(ray_cluster, tmp_path):

@@ -62,30 +62,42 @@ def make_latent(spec: ModelSpec):
 
 
 # -- discriminator objectives ---------------------------------------------------------------------
-class VailObjective:
-    """VAIL: BCE + beta * (mean KL of the bottleneck - I_c), then the dual step on beta."""
+class _Beta:
+    """The VAIL multiplier beta as a 0-dim float64 tensor (kept on the device during an update)."""
 
     def __init__(self, cfg: TrainConfig) -> None:
-        self.beta = float(cfg.vail_beta_init)
+        self.set_beta(cfg.vail_beta_init)
+
+    @property
+    def beta_value(self) -> float:
+        return float(self.beta)
+
+    def set_beta(self, value: float) -> None:
+        self.beta = torch.tensor(float(value), dtype=torch.float64)
+
+
+class VailObjective(_Beta):
+    """VAIL: BCE + beta * (mean KL of the bottleneck - I_c), then the dual step on beta. beta is
+    kept as a 0-dim tensor during an update (no host round trip per step); ``beta_value`` reads it."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        super().__init__(cfg)
         self.ic, self.beta_lr = cfg.vail_ic, cfg.vail_beta_lr
 
-    def loss(self, bce: torch.Tensor, kl_expert: torch.Tensor, kl_policy: torch.Tensor
+    def loss(self, bce: torch.Tensor, kl_expert: torch.Tensor, kl_policy: torch.Tensor, beta: torch.Tensor
              ) -> tuple[torch.Tensor, torch.Tensor]:
         kl_mean = 0.5 * (kl_expert.mean() + kl_policy.mean())
-        return losses.vail_loss(bce, kl_mean, self.beta, self.ic), kl_mean
+        return losses.vail_loss(bce, kl_mean, beta.to(bce.dtype), self.ic), kl_mean
 
     def after_step(self, kl_mean: torch.Tensor) -> None:
-        self.beta = losses.vail_beta_update(self.beta, float(kl_mean.detach()), self.ic, self.beta_lr)
+        self.beta = losses.vail_beta_update(self.beta, kl_mean.detach().double(), self.ic, self.beta_lr)
 
 
-class BceObjective:
+class BceObjective(_Beta):
     """Plain GAIL: the binary cross entropy alone (beta stays at its initial value, unused)."""
 
-    def __init__(self, cfg: TrainConfig) -> None:
-        self.beta = float(cfg.vail_beta_init)
-
-    def loss(self, bce, kl_expert, kl_policy):
-        return bce, torch.zeros(())
+    def loss(self, bce, kl_expert, kl_policy, beta):
+        return bce, torch.zeros((), dtype=bce.dtype)
 
     def after_step(self, kl_mean) -> None:
         pass

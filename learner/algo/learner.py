@@ -36,9 +36,10 @@ from learner.algo import losses
 from learner.algo.adversarial import (RewardInputs, make_disc_objective, make_latent, make_reward,
                                       policy_windows)
 from learner.algo.bc import BC_OBJECTIVES
+from learner.algo.fused import Fused
 from learner.algo.networks import Dims, Nets
 from learner.algo.sampler import ExpertSampler
-from learner.algo.terms import Draw, StepContext, make_terms
+from learner.algo.terms import StepContext, make_terms
 
 
 def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> Nets:
@@ -61,13 +62,30 @@ def _max_norm(cfg: TrainConfig) -> float:
     return cfg.max_grad_norm if cfg.max_grad_norm > 0 else float("inf")
 
 
+def _clip_grads(groups: Sequence[list[torch.nn.Parameter]], max_norm: float) -> list[torch.Tensor]:
+    """``clip_grad_norm_`` of each parameter group (each clipped to ``max_norm`` on its own), with
+    the norms of all groups taken in one pass; returns each group's norm before clipping."""
+    grads = [[p.grad for p in g if p.grad is not None] for g in groups]
+    flat = [x for g in grads for x in g]
+    norms = torch._foreach_norm(flat) if flat else []
+    out, i = [], 0
+    for g in grads:
+        total = torch.linalg.vector_norm(torch.stack(norms[i:i + len(g)])) if g else torch.zeros(())
+        i += len(g)
+        if g and max_norm != float("inf"):
+            torch._foreach_mul_(g, torch.clamp(max_norm / (total + 1e-6), max=1.0))
+        out.append(total)
+    return out
+
+
 def _clip_step(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], loss: torch.Tensor,
-               max_norm: float) -> float:
+               max_norm: float, *, sync: bool = True):
+    """backward, clip, step; returns the gradient norm (a float, or the tensor with ``sync=False``)."""
     opt.zero_grad(set_to_none=True)
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
     opt.step()
-    return float(norm)
+    return float(norm) if sync else norm
 
 
 @dataclass
@@ -118,18 +136,14 @@ class RolloutBatch:
                    _obs_np=obs_np, _eff_np=eff_np, _dones_np=dones_np)
 
 
-class _Stats:
-    """Per-step statistics, averaged per update."""
-
-    def __init__(self) -> None:
-        self.values: dict[str, list[float]] = {}
-
-    def add(self, items: dict) -> None:
-        for k, v in items.items():
-            self.values.setdefault(k, []).append(float(v))
-
-    def means(self) -> dict[str, float]:
-        return {k: float(np.mean(v)) for k, v in self.values.items() if v}
+def _mean_stats(steps: list[dict[str, torch.Tensor]]) -> dict[str, float]:
+    """Per-step statistics (0-dim tensors, or floats) averaged per key, converted to floats once."""
+    keys = list(dict.fromkeys(k for st in steps for k in st))
+    if not keys:
+        return {}
+    means = torch.stack([torch.stack([torch.as_tensor(st[k], dtype=torch.float64) for st in steps if k in st]).mean()
+                         for k in keys])
+    return dict(zip(keys, means.tolist()))
 
 
 class Learner:
@@ -156,6 +170,7 @@ class Learner:
             self.reward = make_reward(self.model, cfg)
         self.disc_objective = make_disc_objective(cfg)
         self.terms = make_terms(self.model.joint_terms, cfg)
+        self._minibatch_loss, self._disc_loss = self.minibatch_loss, self.disc_loss
         self.rng = np.random.default_rng([cfg.seed, 7])
         self.sampler = ExpertSampler(expert, self.rng)
         self.gen = torch.Generator().manual_seed(cfg.seed + 11)
@@ -163,9 +178,14 @@ class Learner:
         self._S = torch.from_numpy(expert.states)
         self._A = torch.from_numpy(expert.actions)
 
+    def use_fused_steps(self, log=None) -> None:
+        """Compile the joint and discriminator steps (on first use; same losses, faster)."""
+        self._minibatch_loss = Fused(self.minibatch_loss, "joint step", log=log)
+        self._disc_loss = Fused(self.disc_loss, "discriminator step", log=log)
+
     @property
     def beta(self) -> float:
-        return self.disc_objective.beta
+        return self.disc_objective.beta_value
 
     def _windows(self, idx: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(self.expert.window_features(idx))
@@ -173,30 +193,35 @@ class Learner:
     def actor_weights(self) -> dict[str, np.ndarray]:
         return self.nets.actor_weights()
 
-    # -- the joint step's forward pass ---------------------------------------------------------
-    def joint_forward(self, ppo: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
-                      policy_windows: torch.Tensor | None = None):
+    # -- the joint step ------------------------------------------------------------------------
+    def draw_joint(self, steps: int, *, rollout_terms: bool = True) -> list[dict[str, dict]]:
+        """Every term's expert draws for ``steps`` joint steps, one vectorized draw per term."""
+        terms = [t for t in self.terms if rollout_terms or not t.needs_rollout]
+        per_term = {t.name: t.draw(self.sampler, self.gen, steps) for t in terms}
+        return [{name: d[i] for name, d in per_term.items()} for i in range(steps)]
+
+    def joint_forward(self, draws: dict[str, dict], ppo: dict[str, torch.Tensor] | None = None):
         """The encoder and policy passes of one joint step, batched by name: ONE encoder pass over
         every window the step needs (the PPO minibatch's, when its codes come from the encoder,
-        and each term's) and ONE policy pass over every (s, z) row.
+        and each term's) and ONE policy pass over every (s, z) row. Pure tensor code of ``draws``
+        (from :meth:`draw_joint`) and ``ppo`` (the minibatch: windows, eps, obs and, for terms
+        that read them, policy_windows).
 
-        ``ppo`` = (windows, eps, obs) of the PPO minibatch, or None for the terms alone. Returns
-        (sum of the terms' weighted losses, their stats, z of the PPO rows, standardized policy
-        means of the PPO rows); the last two are None without ``ppo``.
+        Returns (sum of the terms' weighted losses, their stats, z of the PPO rows, standardized
+        policy means of the PPO rows); the last two are None without ``ppo``.
         """
         nets = self.nets
-        terms = [t for t in self.terms if ppo is not None or not t.needs_rollout]
-        draws: dict[str, Draw] = {t.name: t.draw(self.sampler) for t in terms}
-        windows = {n: self._windows(d.windows) for n, d in draws.items() if d.windows is not None}
+        terms = [t for t in self.terms if t.name in draws]
+        windows = {n: d["windows"] for n, d in draws.items() if "windows" in d}
         if ppo is not None and self.latent.encodes_windows:
-            windows = {"ppo": ppo[0], **windows}
+            windows = {"ppo": ppo["windows"], **windows}
         enc = _batched(nets.encoder, windows)
-        ctx = StepContext(nets=nets, expert_states=self._S, expert_actions=self._A, gen=self.gen,
-                          policy_windows=policy_windows)
+        ctx = StepContext(nets=nets, expert_states=self._S, expert_actions=self._A,
+                          policy_windows=None if ppo is None else ppo.get("policy_windows"))
         rows: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         if ppo is not None:
-            ctx.ppo_z = self.latent.code(enc.get("ppo"), ppo[1])
-            rows["ppo"] = (ppo[2], ctx.ppo_z)
+            ctx.ppo_z = self.latent.code(enc.get("ppo"), ppo["eps"])
+            rows["ppo"] = (ppo["obs"], ctx.ppo_z)
         for t in terms:
             r = t.policy_rows(draws[t.name], enc.get(t.name), ctx)
             if r is not None:
@@ -209,9 +234,44 @@ class Learner:
             stats.update(st)
         return loss, stats, ctx.ppo_z, means.get("ppo")
 
+    def minibatch_loss(self, draws: dict[str, dict], mb: dict[str, torch.Tensor]
+                       ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The joint step's loss on one PPO minibatch: PPO-clip - lambda_H * H + the joint terms
+        (policy and encoder), plus the value loss (value net; z detached for it), so that one
+        backward pass serves both optimizers. Pure tensor code (compiled when ``compile`` is on)."""
+        cfg, nets = self.cfg, self.nets
+        rep_loss, stats, z, mean = self.joint_forward(draws, mb)
+        log_std = nets.policy.clamped_log_std()
+        logp_new = losses.gaussian_log_prob(nets.policy.act_norm(mb["actions"]), mean, log_std)
+        adv = mb["adv"]
+        if cfg.normalize_advantages and adv.shape[0] > 1:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        pg_loss, pst = losses.ppo_clip_loss(logp_new, mb["logp_old"], adv, cfg.clip)
+        entropy = losses.gaussian_entropy(log_std)
+        loss = pg_loss - cfg.ent_coef * entropy + rep_loss
+        v_loss = losses.value_loss(nets.value(mb["obs"], z.detach()), mb["returns"])
+        stats = {**stats, "loss/ppo": pg_loss.detach(), "loss/entropy": entropy.detach(),
+                 "loss/value": v_loss.detach(), "loss/total": loss.detach(),
+                 "ppo/clip_fraction": pst["clip_fraction"], "ppo/approx_kl": pst["approx_kl"]}
+        return loss + v_loss, stats
+
+    def disc_loss(self, expert: dict[str, torch.Tensor], policy: dict[str, torch.Tensor], beta: torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """The discriminator's loss on one minibatch of expert and policy (s, a | code) with their
+        bottleneck noise drawn beforehand. Returns (loss, mean bottleneck KL, stats)."""
+        disc = self.nets.disc
+        le, kl_e = disc.logits_expert_is_high(expert["obs"], expert["actions"], expert["z"], sample=True,
+                                              noise=expert["noise"])
+        lp, kl_p = disc.logits_expert_is_high(policy["obs"], policy["actions"], policy["z"], sample=True,
+                                              noise=policy["noise"])
+        bce, st = losses.discriminator_bce(le, lp)
+        d_loss, kl_mean = self.disc_objective.loss(bce, kl_e, kl_p, beta)
+        return d_loss, kl_mean, {"disc/loss": bce.detach(), "disc/acc_expert": st["acc_expert"],
+                                 "disc/acc_policy": st["acc_policy"], "disc/vail_kl": kl_mean.detach()}
+
     def representation_loss(self) -> tuple[torch.Tensor, dict[str, float]]:
         """The joint terms that need no rollouts (cVAE, contrastive), on fresh expert draws."""
-        loss, stats, _, _ = self.joint_forward()
+        loss, stats, _, _ = self.joint_forward(self.draw_joint(1, rollout_terms=False)[0])
         return loss, {k: float(v) for k, v in stats.items()}
 
     def representation_step(self) -> dict[str, float]:
@@ -260,63 +320,67 @@ class Learner:
             metrics["rollout/episode_length"] = float(b.episode_lengths.mean())
         return metrics
 
+    def _minibatches(self, n: int, size: int, epochs: int) -> list[torch.Tensor]:
+        """Row indices of every minibatch of ``epochs`` shuffled passes over ``n`` rows."""
+        out = []
+        for _ in range(epochs):
+            perm = torch.randperm(n, generator=self.gen)
+            out += [perm[s:s + size] for s in range(0, n, size)]
+        return out
+
     def _update_discriminator(self, b: RolloutBatch, dz: torch.Tensor) -> dict[str, float]:
         """Expert (s, a | the mean code of a window of the same trajectory) against the policy's
-        (s, a | episode code); ``disc_epochs`` passes of ``disc_minibatch``."""
+        (s, a | episode code); ``disc_epochs`` passes of ``disc_minibatch``. The expert rows,
+        their codes (one encoder pass; the encoder does not change here) and the bottleneck noise
+        of every step are drawn at once."""
         cfg, nets, obj = self.cfg, self.nets, self.disc_objective
-        stats = _Stats()
-        for _ in range(cfg.disc_epochs):
-            perm = torch.randperm(b.N, generator=self.gen)
-            for start in range(0, b.N, cfg.disc_minibatch):
-                mb = perm[start:start + cfg.disc_minibatch]
-                es, ea, ewin = self.sampler.expert_steps(len(mb))
-                with torch.no_grad():
-                    ez = self.latent.expert_disc_code(nets, lambda: self._windows(ewin), len(mb), cfg.latent_dim)
-                le, kl_e = nets.disc.logits_expert_is_high(torch.from_numpy(es), torch.from_numpy(ea), ez,
-                                                           sample=True, generator=self.gen)
-                lp, kl_p = nets.disc.logits_expert_is_high(b.obs[mb], b.eff_actions[mb], dz[mb],
-                                                           sample=True, generator=self.gen)
-                bce, st = losses.discriminator_bce(le, lp)
-                d_loss, kl_mean = obj.loss(bce, kl_e, kl_p)
-                _clip_step(self.opt_d, list(nets.disc.parameters()), d_loss, _max_norm(cfg))
-                obj.after_step(kl_mean)
-                stats.add({"disc/loss": bce.detach(), "disc/acc_expert": st["acc_expert"],
-                           "disc/acc_policy": st["acc_policy"], "disc/vail_kl": kl_mean.detach()})
-        return stats.means()
+        mbs = self._minibatches(b.N, cfg.disc_minibatch, cfg.disc_epochs)
+        total = sum(len(mb) for mb in mbs)
+        es, ea, ewin = self.sampler.expert_steps(total)
+        with torch.no_grad():
+            ez = self.latent.expert_disc_code(nets, lambda: self._windows(ewin), total, cfg.latent_dim)
+        noise = torch.randn((2, total, cfg.vail_dim), generator=self.gen)
+        es, ea = torch.from_numpy(es), torch.from_numpy(ea)
+        stats, start = [], 0
+        for mb in mbs:
+            e = slice(start, start + len(mb))
+            start += len(mb)
+            d_loss, kl_mean, st = self._disc_loss(
+                {"obs": es[e], "actions": ea[e], "z": ez[e], "noise": noise[0, e]},
+                {"obs": b.obs[mb], "actions": b.eff_actions[mb], "z": dz[mb], "noise": noise[1, e]}, obj.beta)
+            _clip_step(self.opt_d, list(nets.disc.parameters()), d_loss, _max_norm(cfg), sync=False)
+            obj.after_step(kl_mean)
+            stats.append(st)
+        return _mean_stats(stats)
 
     def _update_policy_encoder(self, b: RolloutBatch, adv: torch.Tensor, returns: torch.Tensor) -> dict[str, float]:
-        """``epochs`` passes of ``minibatch``: PPO-clip - lambda_H * H + the joint terms on policy
-        and encoder; the value loss on the value net (z detached for it), one backward for both."""
-        cfg, nets = self.cfg, self.nets
-        needs_windows = any(t.needs_rollout for t in self.terms)
-        stats = _Stats()
-        for _ in range(cfg.epochs):
-            perm = torch.randperm(b.N, generator=self.gen)
-            for start in range(0, b.N, cfg.minibatch):
-                mb = perm[start:start + cfg.minibatch]
-                rep_loss, rst, z_mb, mean_mb = self.joint_forward(
-                    (b.windows[mb], b.eps[mb], b.obs[mb]), b.policy_windows[mb] if needs_windows else None)
-                log_std = nets.policy.clamped_log_std()
-                logp_new = losses.gaussian_log_prob(nets.policy.act_norm(b.actions[mb]), mean_mb, log_std)
-                a_mb = adv[mb]
-                if cfg.normalize_advantages and len(mb) > 1:
-                    a_mb = (a_mb - a_mb.mean()) / (a_mb.std() + 1e-8)
-                pg_loss, pst = losses.ppo_clip_loss(logp_new, b.logp_old[mb], a_mb, cfg.clip)
-                entropy = losses.gaussian_entropy(log_std)
-                loss = pg_loss - cfg.ent_coef * entropy + rep_loss
-                v_loss = losses.value_loss(nets.value(b.obs[mb], z_mb.detach()), returns[mb])
+        """``epochs`` passes of ``minibatch``: :meth:`minibatch_loss`, one backward, then each
+        optimizer clips its own gradients and steps. Every term's expert draws for all the steps
+        are made up front, and each epoch gathers the batch in its shuffled order once (the
+        minibatches are then slices)."""
+        cfg = self.cfg
+        n, size = b.N, cfg.minibatch
+        perms = [torch.randperm(n, generator=self.gen) for _ in range(cfg.epochs)]
+        draws = iter(self.draw_joint(cfg.epochs * -(-n // size)))
+        fields = {"windows": b.windows, "eps": b.eps, "obs": b.obs, "actions": b.actions, "logp_old": b.logp_old,
+                  "adv": adv, "returns": returns}
+        if any(t.needs_rollout for t in self.terms):
+            fields["policy_windows"] = b.policy_windows
+        max_norm = _max_norm(cfg)
+        stats = []
+        for perm in perms:
+            shuffled = {k: v[perm] for k, v in fields.items()}
+            for start in range(0, n, size):
+                batch = {k: v[start:start + size] for k, v in shuffled.items()}
+                total, st = self._minibatch_loss(next(draws), batch)
                 self.opt_pe.zero_grad(set_to_none=True)
                 self.opt_v.zero_grad(set_to_none=True)
-                (loss + v_loss).backward()
-                gnorm = float(torch.nn.utils.clip_grad_norm_(self.pe_params, _max_norm(cfg)))
-                torch.nn.utils.clip_grad_norm_(self.v_params, _max_norm(cfg))
+                total.backward()
+                gnorm = _clip_grads((self.pe_params, self.v_params), max_norm)[0]
                 self.opt_pe.step()
                 self.opt_v.step()
-                stats.add({**rst, "loss/ppo": pg_loss.detach(), "loss/entropy": entropy.detach(),
-                           "loss/value": v_loss.detach(), "loss/total": loss.detach(),
-                           "ppo/clip_fraction": pst["clip_fraction"], "ppo/approx_kl": pst["approx_kl"],
-                           "ppo/grad_norm": gnorm})
-        return stats.means()
+                stats.append({**st, "ppo/grad_norm": gnorm})
+        return _mean_stats(stats)
 
     # -- behaviour cloning (trainer "bc"; no rollouts) -----------------------------------------
     def bc_step(self) -> dict[str, float]:
@@ -355,7 +419,7 @@ class Learner:
         self.opt_d.load_state_dict(state["opt_d"])
         if self.opt_bc is not None:
             self.opt_bc.load_state_dict(state["opt_bc"])
-        self.disc_objective.beta = float(state["beta"])
+        self.disc_objective.set_beta(float(state["beta"]))
         self.version = int(state["version"])
         self.rng.bit_generator.state = json.loads(state["numpy_rng"])
         self.gen.set_state(state["torch_gen"])

@@ -95,9 +95,10 @@ def vail_loss(bce: torch.Tensor, kl_mean: torch.Tensor, beta: float, info_constr
     return bce + beta * (kl_mean - info_constraint)
 
 
-def vail_beta_update(beta: float, kl_mean: float, info_constraint: float, step: float) -> float:
-    """Dual ascent on beta: max(0, beta + step * (KL - I_c))."""
-    return max(0.0, beta + step * (kl_mean - info_constraint))
+def vail_beta_update(beta, kl_mean, info_constraint: float, step: float):
+    """Dual ascent on beta: max(0, beta + step * (KL - I_c)) (floats, or tensors kept on the device)."""
+    new = beta + step * (kl_mean - info_constraint)
+    return new.clamp(min=0.0) if isinstance(new, torch.Tensor) else max(0.0, new)
 
 
 def cvae_loss(logp_traj: torch.Tensor, mu: torch.Tensor, logvar: torch.Tensor, kl_coef: float

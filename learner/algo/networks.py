@@ -129,15 +129,17 @@ class Discriminator(nn.Module):
         return torch.cat([self.obs_norm(obs), self.act_norm(actions), z], dim=-1)
 
     def logits_expert_is_high(self, obs, actions, z, *, sample: bool,
-                              generator: torch.Generator | None = None):
-        """Returns (logits, kl) where kl is KL(E(u|s,a,z) || N(0,I)) per sample (zeros for gail)."""
+                              generator: torch.Generator | None = None, noise: torch.Tensor | None = None):
+        """Returns (logits, kl) where kl is KL(E(u|s,a,z) || N(0,I)) per sample (zeros for gail).
+        With ``sample``, u = mu + sigma * noise, the noise given or drawn from ``generator``."""
         h = self.body(self._features(obs, actions, z))
         if self.head is None:
             return h.squeeze(-1), torch.zeros(h.shape[0], device=h.device)
         mu, logvar = h.chunk(2, dim=-1)
         logvar = logvar.clamp(-20.0, 5.0)
         if sample:
-            noise = torch.randn(mu.shape, generator=generator, device=mu.device)
+            if noise is None:
+                noise = torch.randn(mu.shape, generator=generator, device=mu.device)
             u = reparameterize(mu, logvar, noise)
         else:
             u = mu

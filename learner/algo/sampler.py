@@ -27,17 +27,25 @@ class ExpertSampler:
     def pairs(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """n window pairs: the first half from the same trajectory (Y=0), the rest from two
         different trajectories (Y=1). Returns (idx1, idx2, Y)."""
+        i1, i2, y = self.pairs_batch(1, n)
+        return i1[0], i2[0], y[0]
+
+    def pairs_batch(self, k: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``k`` independent sets of :meth:`pairs` (n each) in one draw: (idx1, idx2, Y), each (k, n),
+        every row half same-trajectory pairs (Y=0) then different-trajectory pairs (Y=1)."""
         n_same = n // 2
         n_diff = n - n_same
         N = self.x.num_trajectories
         if N < 2:
             raise ValueError("contrastive pairs need at least 2 expert trajectories")
-        t_same = self.rng.integers(0, N, size=n_same)
-        t1 = self.rng.integers(0, N, size=n_diff)
-        t2 = (t1 + self.rng.integers(1, N, size=n_diff)) % N  # never equal to t1
-        idx1 = np.concatenate([self._window_in(t_same), self._window_in(t1)])
-        idx2 = np.concatenate([self._window_in(t_same), self._window_in(t2)])
-        y = np.concatenate([np.zeros(n_same), np.ones(n_diff)]).astype(np.float32)
+        t_same = self.rng.integers(0, N, size=k * n_same)
+        t1 = self.rng.integers(0, N, size=k * n_diff)
+        t2 = (t1 + self.rng.integers(1, N, size=k * n_diff)) % N  # never equal to t1
+        same = self._window_in(t_same).reshape(k, n_same)
+        idx1 = np.concatenate([same, self._window_in(t1).reshape(k, n_diff)], axis=1)
+        idx2 = np.concatenate([self._window_in(t_same).reshape(k, n_same), self._window_in(t2).reshape(k, n_diff)],
+                              axis=1)
+        y = np.broadcast_to(np.concatenate([np.zeros(n_same), np.ones(n_diff)]).astype(np.float32), (k, n)).copy()
         return idx1, idx2, y
 
     def expert_steps(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

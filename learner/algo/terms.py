@@ -3,20 +3,23 @@
 
 A term works in three phases so that the joint step can batch every term's work:
 
-1. :meth:`draw` takes what it needs from the expert set (numpy; it may name expert windows to
-   encode in :attr:`Draw.windows`);
+1. :meth:`draw` takes what it needs for ALL the joint steps of one update at once (one
+   vectorized numpy draw and gather, one torch noise draw) and returns one dict of tensors per
+   step; a ``"windows"`` entry holds expert windows to encode;
 2. after ONE encoder pass over the windows of every term (and the PPO minibatch's),
    :meth:`policy_rows` may ask for policy means at some (s, z) rows;
 3. after ONE policy pass over every term's rows, :meth:`loss` returns its weighted loss and its
    statistics (detached tensors, named ``loss/...``).
 
-Each term receives only its own encoder outputs and policy means, by name: nothing is paired by
-position. A term whose weight is 0 is left out of the step altogether (it draws nothing).
+Phases 2 and 3 are pure tensor functions of the drawn tensors (no random draws, no numpy), so
+the whole joint step can be compiled. Each term receives only its own encoder outputs and policy
+means, by name: nothing is paired by position. A term whose weight is 0 is left out of the step
+altogether (it draws nothing).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
@@ -31,11 +34,7 @@ from learner.algo.sampler import ExpertSampler
 Gaussian = tuple[torch.Tensor, torch.Tensor]   # (mean, log-variance)
 
 
-@dataclass
-class Draw:
-    """What one term drew for one joint step."""
-    windows: np.ndarray | None = None          # expert window indices to encode
-    data: dict = field(default_factory=dict)   # anything else the term needs later
+Draw = dict   # name -> tensor: what one term drew for one joint step
 
 
 @dataclass
@@ -44,7 +43,6 @@ class StepContext:
     nets: Nets
     expert_states: torch.Tensor                # (M, obs_dim), flat expert steps
     expert_actions: torch.Tensor               # (M, act_dim)
-    gen: torch.Generator
     ppo_z: torch.Tensor | None = None          # codes of the PPO minibatch rows (None without PPO)
     policy_windows: torch.Tensor | None = None  # the policy's own windows of the minibatch rows
 
@@ -54,7 +52,7 @@ class JointTerm(Protocol):
     weight: float
     needs_rollout: bool
 
-    def draw(self, sampler: ExpertSampler) -> Draw: ...
+    def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]: ...
 
     def policy_rows(self, draw: Draw, enc: Gaussian | None, ctx: StepContext
                     ) -> tuple[torch.Tensor, torch.Tensor] | None: ...
@@ -73,21 +71,23 @@ class CvaeTerm:
 
     def __init__(self, cfg: TrainConfig) -> None:
         self.weight, self.kl_coef = cfg.vae_coef, cfg.kl_coef
-        self.windows, self.steps = cfg.vae_windows, cfg.vae_steps
+        self.windows, self.steps, self.latent = cfg.vae_windows, cfg.vae_steps, cfg.latent_dim
 
-    def draw(self, sampler: ExpertSampler) -> Draw:
-        idx, rows = sampler.trajectory_steps(self.windows, self.steps)
-        return Draw(windows=idx, data={"rows": rows, "rows_flat": torch.from_numpy(rows.reshape(-1))})
+    def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
+        idx, rows = sampler.trajectory_steps(self.windows * steps, self.steps)
+        feats = torch.from_numpy(sampler.x.window_features(idx)).view(steps, self.windows, -1)
+        rows = torch.from_numpy(rows).view(steps, self.windows, self.steps)
+        noise = torch.randn((steps, self.windows, self.latent), generator=gen)
+        return [{"windows": feats[i], "rows": rows[i], "noise": noise[i]} for i in range(steps)]
 
     def policy_rows(self, draw, enc, ctx):
-        mu, logvar = enc
-        z = reparameterize(mu, logvar, torch.randn(mu.shape, generator=ctx.gen))
-        return ctx.expert_states[draw.data["rows_flat"]], z.repeat_interleave(draw.data["rows"].shape[1], dim=0)
+        z = reparameterize(enc[0], enc[1], draw["noise"])
+        return ctx.expert_states[draw["rows"].reshape(-1)], z.repeat_interleave(draw["rows"].shape[1], dim=0)
 
     def loss(self, draw, enc, means, ctx):
         policy = ctx.nets.policy
-        acts = policy.act_norm(ctx.expert_actions[draw.data["rows_flat"]])
-        logp = losses.gaussian_log_prob(acts, means, policy.clamped_log_std()).view(draw.data["rows"].shape)
+        acts = policy.act_norm(ctx.expert_actions[draw["rows"].reshape(-1)])
+        logp = losses.gaussian_log_prob(acts, means, policy.clamped_log_std()).view(draw["rows"].shape)
         vae, st = losses.cvae_loss(logp, enc[0], enc[1], self.kl_coef)
         return self.weight * vae, {"loss/cvae_nll": st["nll"], "loss/cvae_kl": st["kl"]}
 
@@ -102,16 +102,19 @@ class ContrastiveTerm:
     def __init__(self, cfg: TrainConfig) -> None:
         self.weight, self.margin, self.pairs = cfg.sia_coef, cfg.sia_margin, cfg.sia_pairs
 
-    def draw(self, sampler: ExpertSampler) -> Draw:
-        i1, i2, y = sampler.pairs(self.pairs)
-        return Draw(windows=np.concatenate([i1, i2]), data={"y": torch.from_numpy(y)})
+    def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
+        i1, i2, y = sampler.pairs_batch(steps, self.pairs)
+        feats = torch.from_numpy(sampler.x.window_features(np.concatenate([i1, i2], axis=1).reshape(-1)))
+        feats = feats.view(steps, 2 * self.pairs, -1)
+        y = torch.from_numpy(y)
+        return [{"windows": feats[i], "y": y[i]} for i in range(steps)]
 
     def policy_rows(self, draw, enc, ctx):
         return None
 
     def loss(self, draw, enc, means, ctx):
-        m1, m2 = enc[0].split(len(draw.data["y"]))
-        sia = losses.contrastive_loss(m1, m2, draw.data["y"], self.margin)
+        m1, m2 = enc[0].split(self.pairs)
+        sia = losses.contrastive_loss(m1, m2, draw["y"], self.margin)
         return self.weight * sia, {"loss/contrastive": sia.detach()}
 
 
@@ -127,8 +130,8 @@ class PosteriorTerm:
     def __init__(self, cfg: TrainConfig) -> None:
         self.weight = cfg.info_coef
 
-    def draw(self, sampler: ExpertSampler) -> Draw:
-        return Draw()
+    def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
+        return [{} for _ in range(steps)]
 
     def policy_rows(self, draw, enc, ctx):
         return None

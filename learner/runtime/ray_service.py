@@ -11,6 +11,10 @@ validated on arrival (a bad message is dropped and counted by reason, never fata
 - sync: each iteration, every actor gets one rollout call at the current version with a seed
   derived from (run seed, version, actor); the learner waits for one valid rollout per actor,
   orders them by actor and updates. Exact on-policy PPO, reproducible for a fixed seed.
+- pipelined: the actors roll out with the weights of version v while the learner builds v+1
+  from the rollouts of version v-1 (one round gathered, the next submitted, then the update):
+  a fixed lag of one version, so rollouts and updates overlap and a seed still gives the same
+  weights. PPO's ratio uses the behaviour log-probabilities the rollouts carry.
 - async: every actor always has one rollout call in flight with the newest weights; the learner
   updates as soon as it holds a batch of ``actors`` rollouts no older than ``max_policy_lag``.
 """
@@ -32,7 +36,8 @@ from common.wire import WireSpec
 from learner.runtime.fleet import Fleet
 from learner.runtime.loop import StepResult, run_loop
 from learner.runtime.session import TrainingSession
-from learner.runtime.stream import TrajectoryStream, collect_async, collect_sync, expected_message_bytes
+from learner.runtime.stream import (Round, TrajectoryStream, collect_async, collect_sync, expected_message_bytes,
+                                    gather_round, submit_round)
 from learner.runtime.telemetry import Telemetry
 
 __all__ = ["RayRuntimeError", "connect_ray", "expected_message_bytes", "prepare_local_ray_env", "train_ray"]
@@ -81,6 +86,7 @@ class RayRunner:
         self.checkpoint_every = s.cfg.checkpoint_every
         self.on_iteration = on_iteration
         self.pending: deque = deque()       # accepted rollouts not yet used (async)
+        self.next_round: Round | None = None  # the round the actors are rolling out (pipelined)
         self.seed_words = partial(derive_seed_words, s.cfg.seed)
         self._batch_size = 0
 
@@ -91,6 +97,8 @@ class RayRunner:
         weights_ref = fleet.ray.put(learner.actor_weights())
         if cfg.mode == "sync":
             batch = collect_sync(fleet, self.stream, weights_ref, version, cfg, stop, self.seed_words)
+        elif cfg.mode == "pipelined":
+            batch = self._pipelined(it, Round(weights_ref, version, it), stop)
         else:
             batch = collect_async(fleet, self.stream, self.pending, weights_ref, version, cfg, stop)
         if batch is None:
@@ -105,6 +113,18 @@ class RayRunner:
                         **{f"stream/rejected/{k}": float(v) for k, v in rejected.items()}})
         self._batch_size = len(batch)
         return StepResult(metrics, sum(r.num_steps for r in batch))
+
+    def _pipelined(self, it: int, now: Round, stop) -> list | None:
+        """Gather the round in flight (the first iteration of a process starts one with the current
+        weights, index it-1), then start the next one with the current weights, index it."""
+        if self.next_round is None:
+            self.next_round = Round(now.weights_ref, now.version, it - 1)
+            submit_round(self.fleet, self.next_round, self.cfg, self.seed_words)
+        batch = gather_round(self.fleet, self.stream, self.next_round, self.cfg, stop, self.seed_words)
+        if batch is not None:
+            self.next_round = now
+            submit_round(self.fleet, now, self.cfg, self.seed_words)
+        return batch
 
     def recorded(self, it: int, metrics: dict) -> None:
         tel = self.tel

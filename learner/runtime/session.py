@@ -14,6 +14,7 @@ import torch
 from common.atomic import atomic_write_text
 from common.config import TrainConfig
 from common.expert_arrays import ExpertArrays, build_expert_arrays
+from learner.algo.fused import should_compile
 from learner.algo.learner import Learner
 from learner.data.checkpoint import checkpoint_name, load_latest, save_checkpoint
 from learner.data.task import Task, load_task
@@ -81,6 +82,8 @@ class TrainingSession:
             s.start_iteration, s.env_steps = int(state["iteration"]), int(state.get("env_steps", 0))
             s._trim_metrics_log(s.start_iteration)
             log(f"resumed from {path} at iteration {s.start_iteration}")
+        if should_compile(cfg.compile, s.total_iterations - s.start_iteration):
+            learner.use_fused_steps(log=log)
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.toml", cfg.to_toml())
         info = {

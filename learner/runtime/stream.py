@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import socket
 from collections import deque
+from dataclasses import dataclass
 from typing import Callable
 
 from common.config import TrainConfig
@@ -111,28 +112,49 @@ class TrajectoryStream:
             self._ctx = None
 
 
-def collect_sync(fleet, stream: TrajectoryStream, weights_ref, version: int, cfg: TrainConfig, stop,
-                 seed_words: Callable[[int, int], list[int]]) -> list[Rollout] | None:
-    """One rollout call per actor at ``version`` with its derived seed; wait for one valid rollout
-    of that version from every actor (re-asking actors whose call failed); return them in actor
-    order. None if a stop request came first."""
-    got: dict[int, Rollout] = {}
+@dataclass(frozen=True)
+class Round:
+    """One rollout call per actor: the weights (an object ref), their version, and the round's
+    index, from which each actor's rollout seed is derived."""
+    weights_ref: object
+    version: int
+    index: int
+
+
+def submit_round(fleet, rnd: Round, cfg: TrainConfig, seed_words: Callable[[int, int], list[int]]) -> None:
     for i in range(cfg.actors):
-        fleet.submit(i, weights_ref, version, seed_words(version, i))
+        fleet.submit(i, rnd.weights_ref, rnd.version, seed_words(rnd.index, i))
+
+
+def gather_round(fleet, stream: TrajectoryStream, rnd: Round, cfg: TrainConfig, stop,
+                 seed_words: Callable[[int, int], list[int]]) -> list[Rollout] | None:
+    """Wait for one valid rollout of ``rnd.version`` from every actor (re-asking actors whose call
+    failed, with the same weights and seed); return them in actor order. Another version, or a
+    second message from an actor, is counted as stale. None if a stop request came first."""
+    got: dict[int, Rollout] = {}
     while len(got) < cfg.actors and not stop.set:
-        for r in stream.receive(50, current_version=version):
-            if r.version != version or r.actor in got:
+        for r in stream.receive(50, current_version=rnd.version):
+            if r.version != rnd.version or r.actor in got:
                 stream.reject("stale")
                 continue
             got[r.actor] = r
         _, failed = fleet.poll()
         for i in failed:
             if i not in got:
-                fleet.submit(i, weights_ref, version, seed_words(version, i))
+                fleet.submit(i, rnd.weights_ref, rnd.version, seed_words(rnd.index, i))
     if len(got) < cfg.actors:
         return None
     fleet.poll()
     return [got[i] for i in sorted(got)]
+
+
+def collect_sync(fleet, stream: TrajectoryStream, weights_ref, version: int, cfg: TrainConfig, stop,
+                 seed_words: Callable[[int, int], list[int]]) -> list[Rollout] | None:
+    """sync: one round at ``version`` (its index is the version), gathered at once: exact
+    on-policy data. None if a stop request came first."""
+    rnd = Round(weights_ref, version, version)
+    submit_round(fleet, rnd, cfg, seed_words)
+    return gather_round(fleet, stream, rnd, cfg, stop, seed_words)
 
 
 def collect_async(fleet, stream: TrajectoryStream, pending: deque, weights_ref, version: int, cfg: TrainConfig,

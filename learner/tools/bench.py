@@ -111,23 +111,74 @@ def bench_rollout(cfg: TrainConfig, seconds: float) -> dict:
 
 
 def bench_learner(cfg: TrainConfig, seconds: float) -> dict:
+    """Updates/s on one fixed batch, plain and with the compiled steps (the compile itself is
+    timed apart), plus where one update's time goes."""
     import torch
     from actors.worker import RolloutWorker
+    from learner.algo.fused import should_compile
     torch.set_num_threads(cfg.torch_threads)
     task, expert, learner = _setup(cfg)
     w = RolloutWorker(spec=task.spec, expert=expert, num_envs=cfg.actors * cfg.envs_per_actor,
                       latent_dim=cfg.latent_dim, actor_index=0, seed=0)
     w.set_weights(learner.actor_weights(), 0)
     batch = w.rollout_split(cfg.horizon, cfg.actors)
-    learner.update(batch)   # warm-up
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        learner.update(batch)
-        n += 1
-    dt = time.perf_counter() - t0
     per_update = cfg.epochs * -(-cfg.batch_size // cfg.minibatch) + cfg.disc_epochs * -(-cfg.batch_size // cfg.disc_minibatch)
-    return {"updates_per_s": n / dt, "gradient_steps_per_s": n * per_update / dt,
-            "gradient_steps_per_update": per_update, "torch_threads": cfg.torch_threads}
+
+    def rate() -> float:
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds:
+            learner.update(batch)
+            n += 1
+        return n / (time.perf_counter() - t0)
+
+    learner.update(batch)   # warm-up
+    plain = rate()
+    out = {"plain_updates_per_s": plain, "gradient_steps_per_update": per_update, "torch_threads": cfg.torch_threads,
+           "breakdown_ms": _update_breakdown(learner, batch)}
+    fused = None
+    if should_compile(cfg.compile, cfg.total_iterations):
+        learner.use_fused_steps()
+        t0 = time.perf_counter()
+        learner.update(batch)
+        out["compile_s"] = time.perf_counter() - t0
+        fused = rate()
+        out["fused_updates_per_s"] = fused
+        out["fused_breakdown_ms"] = _update_breakdown(learner, batch)
+    best = fused if fused is not None else plain
+    out.update({"updates_per_s": best, "gradient_steps_per_s": best * per_update,
+                "default": "fused" if fused is not None else "plain"})
+    return out
+
+
+def _update_breakdown(learner, batch, n: int = 3) -> dict:
+    """Milliseconds per update in its parts (wrapped timers; the total is measured on its own)."""
+    parts = {"discriminator": "_update_discriminator", "policy_encoder": "_update_policy_encoder"}
+    acc: dict[str, float] = dict.fromkeys(parts, 0.0)
+    saved = {k: getattr(learner, m) for k, m in parts.items()}
+
+    def timed(key, fn):
+        def run(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc[key] += time.perf_counter() - t0
+        return run
+
+    for key, meth in parts.items():
+        setattr(learner, meth, timed(key, saved[key]))
+    try:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            learner.update(batch)
+        total = (time.perf_counter() - t0) / n
+    finally:
+        for key, meth in parts.items():
+            setattr(learner, meth, saved[key])
+    out = {k: 1e3 * v / n for k, v in acc.items()}
+    out["rollout_stack_rewards_gae"] = 1e3 * total - sum(out.values())
+    out["total"] = 1e3 * total
+    return out
 
 
 def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
@@ -185,37 +236,66 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
             "note": "single process, policy+value PPO only (no discriminator/encoder), reward 0"}
 
 
-def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path) -> dict:
+def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path, *,
+              modes: tuple[str, ...] = ("sync", "pipelined", "async"), envs: list[int] | None = None) -> dict:
+    """End-to-end env steps/s of the Ray runtime in local mode for each mode and actor count (and
+    envs per actor), with where an iteration's time goes (learner update vs waiting for rollouts)
+    and the peak RSS of the whole process tree. The learner's steps are compiled as in a long
+    training run (``compile``), the compile falling in the warm-up iterations."""
+    from learner.algo.fused import should_compile
     from learner.runtime.ray_service import connect_ray, train_ray
     started = connect_ray(cfg, None, log=lambda m: None)   # sets Ray's environment before importing it
     import ray
-    out: dict = {}
+    out: dict = {"runs": {}}
+    compile_setting = "on" if should_compile(cfg.compile, cfg.iterations) else "off"
     try:
         with PeakRss() as peak:
-            for mode in ("sync", "async"):
+            for mode in modes:
                 for n in actor_counts:
-                    c = cfg.replace(mode=mode, actors=n, iterations=iterations, metrics_port=-1,
-                                    checkpoint_every=10**9, log_every=10**9, minibatch=min(cfg.minibatch, n * cfg.envs_per_actor * cfg.horizon))
-                    run_dir = run_root / f"{mode}-{n}"
-                    t = {}
-
-                    def on_it(it, m, t=t):
-                        if it == 2:
-                            t["t0"], t["s0"] = time.perf_counter(), m["env_steps"]
-                        t["t1"], t["s1"] = time.perf_counter(), m["env_steps"]
-
-                    train_ray(c, run_dir, log=lambda m: None, on_iteration=on_it)
-                    out[f"{mode}_{n}_actors_env_steps_per_s"] = (t["s1"] - t["s0"]) / (t["t1"] - t["t0"])
+                    for e in envs or [cfg.envs_per_actor]:
+                        horizon = max(1, cfg.batch_size // (n * e))   # the same steps per update
+                        c = cfg.replace(mode=mode, actors=n, envs_per_actor=e, horizon=horizon, iterations=iterations,
+                                        metrics_port=-1, checkpoint_every=10**9, log_every=10**9,
+                                        compile=compile_setting, minibatch=min(cfg.minibatch, n * e * horizon))
+                        out["runs"][f"{mode}_{n}x{e}"] = _e2e_run(c, run_root / f"{mode}-{n}x{e}", train_ray)
         out["peak_rss_bytes"] = peak.peak
         out["peak_rss_gib"] = peak.peak / 2**30
     finally:
         if started:
             ray.shutdown()
+    for key, r in out["runs"].items():
+        out[f"{key}_env_steps_per_s"] = r["env_steps_per_s"]
+    default = f"{cfg.mode}_8x{cfg.envs_per_actor}"
+    if default in out["runs"]:
+        out["default_mode"] = cfg.mode
+        out["default_8_actors_env_steps_per_s"] = out["runs"][default]["env_steps_per_s"]
     return out
 
 
+def _e2e_run(c: TrainConfig, run_dir: Path, train_ray) -> dict:
+    """One run: env steps/s over the iterations after the first 2 (warm-up, compile), and the
+    mean update and rollout-wait seconds per iteration."""
+    t: dict = {"upd": [], "wait": []}
+
+    def on_it(it, m):
+        if it == 2:
+            t["t0"], t["s0"] = time.perf_counter(), m["env_steps"]
+        elif it > 2:
+            t["upd"].append(m["time/update_s"])
+            t["wait"].append(m["time/rollout_s"])
+        t["t1"], t["s1"] = time.perf_counter(), m["env_steps"]
+
+    train_ray(c, run_dir, log=lambda m: None, on_iteration=on_it)
+    dt = t["t1"] - t["t0"]
+    iters = max(1, len(t["upd"]))
+    return {"env_steps_per_s": (t["s1"] - t["s0"]) / dt, "iteration_s": dt / iters,
+            "update_s": sum(t["upd"]) / iters, "rollout_wait_s": sum(t["wait"]) / iters,
+            "steps_per_update": c.batch_size, "horizon": c.horizon}
+
+
 def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts: list[int], iterations: int,
-              run_root: Path) -> dict:
+              run_root: Path, modes: tuple[str, ...] = ("sync", "pipelined", "async"),
+              envs: list[int] | None = None) -> dict:
     result: dict = {"machine": {"cpus": os.cpu_count()}, "config": {
         "env": cfg.env, "actors": cfg.actors, "envs_per_actor": cfg.envs_per_actor, "horizon": cfg.horizon,
         "epochs": cfg.epochs, "minibatch": cfg.minibatch}}
@@ -228,7 +308,7 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
     if "ppo" in what:
         result["ppo"] = bench_ppo(cfg, seconds)
     if "e2e" in what:
-        result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root)
+        result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root, modes=modes, envs=envs)
     return result
 
 
@@ -238,7 +318,9 @@ def main_bench(args) -> int:
     what = ["wire", "rollout", "learner", "ppo", "e2e"] if args.what == "all" else [args.what]
     with tempfile.TemporaryDirectory(prefix="mmgail-bench-") as tmp:
         res = run_bench(what, cfg, seconds=args.seconds, actor_counts=[int(a) for a in args.actors.split(",")],
-                        iterations=args.iterations, run_root=Path(tmp))
+                        iterations=args.iterations, run_root=Path(tmp),
+                        modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
+                        envs=[int(e) for e in args.envs.split(",")] if args.envs else None)
     print(json.dumps(res, indent=2))
     return 0
 

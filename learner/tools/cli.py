@@ -161,7 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int, help="seed (default 0)")
     t.add_argument("--runtime", choices=("inline", "ray"), help="inline (one process) or ray")
     t.add_argument("--actors", type=int, help="rollout actors (default 8)")
-    t.add_argument("--mode", choices=("sync", "async"), help="ray runtime: sync (reproducible) or async")
+    t.add_argument("--mode", choices=("sync", "pipelined", "async"),
+                   help="ray runtime: sync (on-policy, reproducible), pipelined (one-version lag, reproducible) or async")
     t.add_argument("--address", help="Ray cluster address (e.g. auto); default: RAY_ADDRESS, else local mode")
     t.add_argument("--metrics-port", type=int, help="Prometheus port (default 9400; 0 = any free port, -1 = off)")
     t.add_argument("--resume", metavar="RUN_DIR", help="continue the run in RUN_DIR from its last checkpoint")
@@ -196,6 +197,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seconds", type=float, default=5.0, help="duration of each micro-benchmark")
     b.add_argument("--actors", default="1,2,4,8", help="actor counts for the end-to-end runs")
     b.add_argument("--iterations", type=int, default=12, help="iterations per end-to-end run (first 2 are warm-up)")
+    b.add_argument("--modes", default="sync,pipelined,async", help="runtime modes of the end-to-end runs")
+    b.add_argument("--envs", help="envs per actor to try in the end-to-end runs, e.g. 1,2,4 (default: the "
+                   "config's); the horizon shrinks so that every run has the same steps per update")
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     b.set_defaults(func=lambda a: __import__("learner.tools.bench", fromlist=["main_bench"]).main_bench(a))
 
