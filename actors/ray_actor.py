@@ -23,8 +23,10 @@ class RolloutActor:
     """Plain class; :func:`remote_actor_class` turns it into a Ray actor."""
 
     def __init__(self, *, actor_index: int, endpoint: str, spec, expert, num_envs: int, latent_dim: int,
-                 seed: int, curve: dict | None = None) -> None:
+                 seed: int, curve: dict | None = None, nice: int = 0) -> None:
         import zmq
+        if nice:
+            os.nice(nice)
         self.actor_index = actor_index
         self.worker = RolloutWorker(spec=spec, expert=expert, num_envs=num_envs, latent_dim=latent_dim,
                                     actor_index=actor_index, seed=seed)

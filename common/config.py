@@ -179,6 +179,9 @@ class TrainConfig:
                            lo=0, area="runtime")
     actor_num_cpus: float = _f(0.25, "CPUs Ray reserves per rollout actor (8 x 0.25 fills 2 cores).",
                                lo=0, hi=64, area="runtime")
+    actor_nice: int = _f(5, "Scheduling niceness added to each rollout actor process (0 = none). Where actors "
+                         "share cores with the learner, the learner is the bottleneck; a lower priority for the "
+                         "actors keeps it from waiting on them.", lo=0, hi=19, area="runtime")
     ray_num_cpus: int = _f(2, "CPUs of the single-node Ray that local mode starts.", lo=1, hi=4096, area="runtime")
     torch_threads: int = _f(1, "torch intra-op threads of the learner.", lo=1, hi=256, area="runtime")
     compile: str = _f("auto", "Compile the learner's joint and discriminator steps with torch.compile: 'on', 'off', "
