@@ -73,7 +73,8 @@ def remote_actor_class(*, num_cpus: float, max_restarts: int):
 
 
 def derive_seed_words(seed: int, version: int, actor: int) -> list[int]:
-    """The per-rollout seed of sync mode: a function of run seed, policy version and actor index."""
+    """The seed of one rollout call in sync and pipelined mode: a function of the run seed, the
+    round (the policy version in sync mode, the iteration in pipelined mode) and the actor index."""
     return [int(seed), int(version), int(actor), 0x5EED]
 
 

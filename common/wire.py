@@ -60,6 +60,8 @@ the first one:
    disagree with each other or with the :class:`WireSpec`, T outside ``[1, max_horizon]``, B
    outside ``[1, max_envs]``, or k different from the number of true ``dones``.
 8. ``nonfinite``: NaN or inf in a float array.
+   ``implausible``: a finite value no rollout of the task can hold (observations far outside the
+   task's region, absurd actions, log-probabilities or epsilons; bounds in :class:`WireSpec`).
 9. ``unknown_actor``: ``actor`` outside ``[0, num_actors)``.
 10. ``bad_version``: ``version < 0`` or ``version > current_version``.
 11. ``bad_window``: a ``window_idx`` outside ``[0, num_windows)`` or an episode length below 1.
@@ -87,7 +89,7 @@ SCHEMA_VERSION = 1
 KIND_ROLLOUT = "rollout"
 
 REJECT_REASONS = ("oversize", "garbage", "schema_version", "keys", "types", "dtype", "shape",
-                  "nonfinite", "unknown_actor", "bad_version", "bad_window")
+                  "nonfinite", "implausible", "unknown_actor", "bad_version", "bad_window")
 
 #: Fixed wire dtype of every Rollout array field, in message order.
 ARRAY_DTYPES: dict[str, str] = {
@@ -144,14 +146,33 @@ class WireSpec:
     """Largest accepted B (environments per rollout)."""
     max_bytes: int = 64 * 2**20
     """Largest accepted message, in bytes."""
+    # plausibility: finite values a rollout of this task cannot hold (inf = no bound)
+    obs_abs_max: float = math.inf
+    """Largest accepted |value| in ``obs`` and ``last_obs``."""
+    action_abs_max: float = math.inf
+    """Largest accepted |value| in ``actions`` (raw policy samples)."""
+    logp_min: float = -math.inf
+    """Smallest accepted behaviour log-probability."""
+    logp_max: float = math.inf
+    """Largest accepted behaviour log-probability."""
+    eps_abs_max: float = math.inf
+    """Largest accepted |value| of the standard-normal ``eps``."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.type in ("float", float):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
+                    raise TypeError(f"WireSpec.{f.name} must be a number, got {v!r}")
+                continue
             if isinstance(v, bool) or not isinstance(v, int):
                 raise TypeError(f"WireSpec.{f.name} must be an int, got {type(v).__name__}")
             if v < 1:
                 raise ValueError(f"WireSpec.{f.name} must be >= 1, got {v}")
+        if not (self.obs_abs_max > 0 and self.action_abs_max > 0 and self.eps_abs_max > 0
+                and self.logp_min < self.logp_max):
+            raise ValueError(f"WireSpec: empty plausibility bounds ({self.obs_abs_max}, {self.action_abs_max}, "
+                             f"[{self.logp_min}, {self.logp_max}], {self.eps_abs_max})")
 
 
 class _ExtTypeRejected(Exception):
@@ -357,6 +378,17 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
     for name in _FLOAT_FIELDS:
         if not np.isfinite(out[name]).all():
             raise WireError("nonfinite", f"arrays.{name} contains NaN or inf")
+
+    # 8b. implausible: finite, but outside what any rollout of this task can hold
+    for name, lo, hi in (("obs", -spec.obs_abs_max, spec.obs_abs_max),
+                         ("last_obs", -spec.obs_abs_max, spec.obs_abs_max),
+                         ("actions", -spec.action_abs_max, spec.action_abs_max),
+                         ("logp", spec.logp_min, spec.logp_max),
+                         ("eps", -spec.eps_abs_max, spec.eps_abs_max)):
+        a = out[name]
+        if a.size and (float(a.min()) < lo or float(a.max()) > hi):
+            raise WireError("implausible", f"arrays.{name} spans [{float(a.min()):.4g}, {float(a.max()):.4g}], "
+                                           f"plausible is [{lo:.4g}, {hi:.4g}]")
 
     # 9. unknown_actor
     if not 0 <= actor < spec.num_actors:

@@ -296,3 +296,42 @@ def test_grouped_clip_equals_clip_grad_norm_per_group():
         for p, q in zip(g, r):
             torch.testing.assert_close(p.grad, q.grad)
     assert float(got[0]) > 0.5     # it did have to clip
+
+
+def test_an_update_on_absurd_data_skips_its_steps_and_keeps_the_weights_finite():
+    """A rollout that slipped past the stream's bounds (here 3e38 in one observation) makes every
+    loss non-finite: the learner refuses those steps, counts them, and its weights stay finite."""
+    from actors.worker import RolloutWorker
+    learner = _learner("ours")
+    cfg = learner.cfg
+    w = RolloutWorker(spec=learner.spec, expert=learner.expert, num_envs=cfg.actors, latent_dim=cfg.latent_dim,
+                      actor_index=0, seed=0)
+    w.set_weights(learner.actor_weights(), 0)
+    rollouts = w.rollout_split(cfg.horizon, cfg.actors)
+    rollouts[0].obs[3, 0, :] = 3e38
+    before = {k: v.clone() for k, v in learner.nets.state_dict().items()}
+    m = learner.update(rollouts)
+    assert m["learner/skipped_steps"] > 0 and learner.skipped_steps == m["learner/skipped_steps"]
+    for k, v in learner.nets.state_dict().items():
+        assert torch.isfinite(v).all(), k
+    # a clean batch afterwards trains normally
+    clean = w.rollout_split(cfg.horizon, cfg.actors)
+    m2 = learner.update(clean)
+    assert m2["learner/skipped_steps"] == 0.0
+    assert any(not torch.equal(before[k], v) for k, v in learner.nets.state_dict().items())
+
+
+def test_non_finite_weights_are_never_checkpointed(tmp_path):
+    from learner.data.checkpoint import list_checkpoints
+    from learner.runtime.session import NonFiniteWeightsError, TrainingSession
+    cfg = TrainConfig(**{**SMALL, "runtime": "inline", "iterations": 2})
+    said = []
+    s = TrainingSession.open(cfg, tmp_path / "run", resume=False, runtime="inline", log=said.append)
+    good = s.checkpoint(1)
+    with torch.no_grad():
+        s.learner.nets.policy.log_std.fill_(float("nan"))
+    with pytest.raises(NonFiniteWeightsError, match="policy.log_std"):
+        s.checkpoint(2)
+    s.finish(2)                               # the final checkpoint is refused too, with a message
+    assert list_checkpoints(tmp_path / "run") == [good]
+    assert any("non-finite" in m for m in said)

@@ -288,3 +288,30 @@ def test_large_iteration_numbers_stay_visible_and_payload_cannot_override(tmp_pa
     assert data["iteration"] == 5
     with pytest.raises(ValueError):
         save_checkpoint(tmp_path, 6, {}, keep=0)
+
+
+def test_pruning_counts_readable_checkpoints_only(tmp_path):
+    """An unreadable file under a checkpoint name is neither counted nor deleted: with keep=1 the
+    newest good checkpoint survives beside it (it used to delete every good one)."""
+    from learner.data.checkpoint import list_checkpoints, save_checkpoint
+    save_checkpoint(tmp_path, 1, {"v": 1}, keep=1)
+    broken = tmp_path / "checkpoints" / "ckpt_00000005.pt"
+    broken.write_bytes(b"not a checkpoint")
+    newest = save_checkpoint(tmp_path, 3, {"v": 3}, keep=1)    # older than the broken name
+    assert list_checkpoints(tmp_path) == [newest, broken]
+    save_checkpoint(tmp_path, 9, {"v": 9}, keep=2)
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["ckpt_00000003.pt", "ckpt_00000005.pt",
+                                                            "ckpt_00000009.pt"]
+    save_checkpoint(tmp_path, 10, {"v": 10}, keep=2)
+    assert [p.name for p in list_checkpoints(tmp_path)] == ["ckpt_00000005.pt", "ckpt_00000009.pt",
+                                                            "ckpt_00000010.pt"]
+
+
+def test_stray_temp_files_are_removed(tmp_path):
+    from learner.data.checkpoint import list_checkpoints, remove_stray_temp_files, save_checkpoint
+    keep = save_checkpoint(tmp_path, 2, {}, keep=3)
+    stray = tmp_path / "checkpoints" / ".tmp_ckpt_00000004.pt.999"
+    stray.write_bytes(b"x")
+    assert remove_stray_temp_files(tmp_path) == [stray]
+    assert not stray.exists() and list_checkpoints(tmp_path) == [keep]
+    assert remove_stray_temp_files(tmp_path / "nowhere") == []

@@ -108,3 +108,54 @@ def test_quick_evaluation_during_training_is_logged(tmp_path):
     assert rc == 0
     last = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()][-1]
     assert last["iteration"] == 3 and last["eval/r_mse"] >= 0 and 0 <= last["eval/min_mode_share"] <= 1
+
+
+def _snapshot(d):
+    return {p.relative_to(d): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def test_a_run_dir_with_only_a_config_is_a_run(tmp_path, capsys):
+    """A crash before the first checkpoint leaves config.toml, expert.json, a partial metrics log
+    and maybe a temp file: a new ``train`` into it is refused and changes nothing; ``--resume``
+    removes the temp file and starts at iteration 0 with the saved config, the log not doubled."""
+    rc, out = _train(tmp_path)
+    assert rc == 0
+    import shutil
+    shutil.rmtree(out / "checkpoints")
+    (out / "checkpoints").mkdir()
+    (out / "checkpoints" / ".tmp_ckpt_00000002.pt.12345").write_bytes(b"half a file")
+    before = _snapshot(out)
+    capsys.readouterr()
+    rc, _ = _train(tmp_path)
+    err = capsys.readouterr().err
+    assert rc == 2 and "already holds a run" in err and len(err.strip().splitlines()) == 1
+    assert _snapshot(out) == before
+    assert main(["train", "--resume", str(out), "--iterations", "3"]) == 0
+    assert not (out / "checkpoints" / ".tmp_ckpt_00000002.pt.12345").exists()
+    its = [json.loads(x)["iteration"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert its == [1, 2, 3]
+
+
+@pytest.mark.parametrize("flag", [["--env", "traffic"], ["--seed", "4"], ["--model", "gail"], ["--out", "x"],
+                                  ["--config", "c.toml"], ["--no-manifold"]])
+def test_resume_with_a_conflicting_flag_is_an_error_naming_it(tmp_path, capsys, flag):
+    rc, out = _train(tmp_path)
+    assert rc == 0
+    before = _snapshot(out)
+    capsys.readouterr()
+    assert main(["train", "--resume", str(out), *flag]) == 2
+    err = capsys.readouterr().err
+    assert flag[0] in err and len(err.strip().splitlines()) == 1
+    assert _snapshot(out) == before
+
+
+def test_generate_refuses_to_overwrite_without_force(tmp_path, capsys):
+    rc, out = _train(tmp_path)
+    assert rc == 0
+    demo = tmp_path / "mine"
+    demo.with_suffix(".npz").write_bytes(b"my precious demonstrations")
+    assert main(["generate", str(out), "--z", "0,0", "--out", str(demo)]) == 2
+    assert demo.with_suffix(".npz").read_bytes() == b"my precious demonstrations"
+    assert "--force" in capsys.readouterr().err
+    assert main(["generate", str(out), "--z", "0,0", "--out", str(demo), "--force"]) == 0
+    assert np.load(demo.with_suffix(".npz"))["positions"].shape[0] == 1

@@ -105,7 +105,11 @@ def _bad_messages(oversize_bytes, spec_obs=10):
     unknown = Rollout(**{**good.__dict__, "actor": 99})
     shapes = Rollout(**{**good.__dict__, "obs": np.zeros((32, 1, 7), np.float32),
                         "last_obs": np.zeros((1, 7), np.float32)})
+    absurd_obs = np.zeros((32, 1, spec_obs), np.float32)
+    absurd_obs[5, 0, 3] = 3e38          # finite, passes every schema check, would turn an update to NaN
+    absurd = Rollout(**{**good.__dict__, "obs": absurd_obs})
     return {
+        "implausible": encode_rollout(absurd),
         "garbage": b"\x00\xffnot msgpack at all" * 3,
         "schema_version": msgpack.packb(wrong_schema),
         "shape": encode_rollout(shapes),
@@ -139,6 +143,9 @@ def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
     assert m["iteration"] == 3
     for reason in bad:
         assert m.get(f"stream/rejected/{reason}", 0) >= 1, (reason, {k: v for k, v in m.items() if "rejected" in k})
+    from learner.data.checkpoint import load_latest
+    nets = load_latest(tmp_path / "r")[1]["learner"]["nets"]
+    assert all(torch.isfinite(t).all() for t in nets.values() if t.is_floating_point())
 
 
 @pytest.mark.parametrize("mode", ["sync", "pipelined"])

@@ -75,3 +75,20 @@ def test_trajectory_steps_cover_whole_trajectory():
     # every step of trajectory 2 gets drawn
     t2 = rows[traj == 2].ravel()
     assert set(t2.tolist()) == set(range(10, 18))
+
+
+def test_pairs_batch_rows_are_independent_pair_sets():
+    demos = generate_experts("circle", 6, 0)
+    arrays = build_expert_arrays(demos, window=4, history=5)
+    s = ExpertSampler(arrays, np.random.default_rng(3))
+    i1, i2, y = s.pairs_batch(5, 10)
+    assert i1.shape == i2.shape == y.shape == (5, 10)
+    t1, t2 = arrays.window_trajectory(i1), arrays.window_trajectory(i2)
+    assert (y[:, :5] == 0).all() and (y[:, 5:] == 1).all()
+    assert (t1[:, :5] == t2[:, :5]).all() and (t1[:, 5:] != t2[:, 5:]).all()
+    assert len({tuple(r) for r in i1}) == 5          # each step gets its own draw
+    # one set drawn by pairs() is the same stream as a batch of one
+    a = ExpertSampler(arrays, np.random.default_rng(9)).pairs(10)
+    b = ExpertSampler(arrays, np.random.default_rng(9)).pairs_batch(1, 10)
+    for x, z in zip(a, b):
+        np.testing.assert_array_equal(x, z[0])

@@ -114,3 +114,28 @@ def test_collect_async_returns_none_when_stopped_and_keeps_pending():
         batch = collect_async(fleet, st, pending, None, 6, cfg, SimpleNamespace(set=False))
         assert len(batch) == 2 and {r.version for r in batch} == {6}
         assert collect_async(fleet, st, pending, None, 6, cfg, SimpleNamespace(set=True)) is None
+
+
+@pytest.mark.parametrize("env", ["circle", "traffic"])
+def test_real_rollouts_are_plausible_under_the_task_bounds(env):
+    """The bounds reject absurd values, never a real rollout (here 2,048 steps of each task with a
+    fresh policy, whose actions are the most spread out)."""
+    from actors.worker import RolloutWorker
+    from common.config import TrainConfig
+    from common.expert_arrays import build_expert_arrays
+    from common.wire import WireSpec, decode_rollout
+    from learner.algo.learner import Learner
+    from learner.data.task import load_task
+    from learner.runtime.stream import plausibility_bounds
+    cfg = TrainConfig(env=env, demos_per_mode=8, eval_trajectories=3)
+    task = load_task(cfg)
+    expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
+    learner = Learner(cfg, task.spec, expert)
+    bounds = plausibility_bounds(cfg, task.spec)
+    wire = WireSpec(obs_dim=task.spec.obs_dim, act_dim=task.spec.act_dim, latent_dim=cfg.latent_dim, num_actors=1,
+                    num_windows=expert.num_windows, **bounds)
+    w = RolloutWorker(spec=task.spec, expert=expert, num_envs=4, latent_dim=cfg.latent_dim, actor_index=0, seed=1)
+    w.set_weights(learner.actor_weights(), 0)
+    for _ in range(4):
+        decode_rollout(encode_rollout(w.rollout(128)), wire, current_version=0)
+    assert bounds["obs_abs_max"] < 10 and bounds["logp_max"] <= 20

@@ -16,7 +16,8 @@ from common.wire import (REJECT_REASONS, SCHEMA_VERSION, RejectCounter, WireErro
 
 T, B, OD, AD, LD = 5, 3, 10, 2, 2
 NUM_ACTORS, NUM_WINDOWS, CURRENT = 4, 50, 7
-SPEC = WireSpec(obs_dim=OD, act_dim=AD, latent_dim=LD, num_actors=NUM_ACTORS, num_windows=NUM_WINDOWS)
+SPEC = WireSpec(obs_dim=OD, act_dim=AD, latent_dim=LD, num_actors=NUM_ACTORS, num_windows=NUM_WINDOWS,
+                obs_abs_max=50.0, action_abs_max=50.0, logp_min=-1e3, logp_max=20.0, eps_abs_max=20.0)
 
 
 def make_rollout(seed: int = 0, actor: int = 2, version: int = 6) -> Rollout:
@@ -170,6 +171,14 @@ def _negative_window():
     return pack(set_array(as_dict(), "window_idx", w))
 
 
+def _absurd(name, value, where=(0, 1)):
+    def make():
+        a = getattr(make_rollout(), name).copy()
+        a[where] = value
+        return pack(set_array(as_dict(), name, a))
+    return make
+
+
 CASES = {
     "garbage bytes": (lambda: b"\xc1\x00 definitely not msgpack", "garbage"),
     "truncated": (lambda: encode_rollout(make_rollout())[:-7], "garbage"),
@@ -186,6 +195,13 @@ CASES = {
     "actor == num_actors": (_actor_eq_num_actors, "unknown_actor"),
     "version > current": (_version_gt_current, "bad_version"),
     "negative window": (_negative_window, "bad_window"),
+    "obs 3e38": (_absurd("obs", 3e38, (0, 1, 2)), "implausible"),
+    "obs -1e20": (_absurd("obs", -1e20, (2, 0, 0)), "implausible"),
+    "actions 3e38": (_absurd("actions", 3e38, (1, 1, 0)), "implausible"),
+    "logp -3e38": (_absurd("logp", -3e38), "implausible"),
+    "logp +1e6": (_absurd("logp", 1e6), "implausible"),
+    "eps 3e38": (_absurd("eps", 3e38, (0, 0, 1)), "implausible"),
+    "last_obs 3e38": (_absurd("last_obs", 3e38, (1, 3)), "implausible"),
 }
 
 

@@ -78,14 +78,26 @@ def _clip_grads(groups: Sequence[list[torch.nn.Parameter]], max_norm: float) -> 
     return out
 
 
+def _finite(*xs: torch.Tensor) -> bool:
+    """Whether every given loss / gradient norm is finite (one host sync for all)."""
+    return bool(torch.isfinite(torch.stack([x.detach().reshape(()).float() for x in xs])).all())
+
+
 def _clip_step(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], loss: torch.Tensor,
-               max_norm: float, *, sync: bool = True):
-    """backward, clip, step; returns the gradient norm (a float, or the tensor with ``sync=False``)."""
+               max_norm: float, *, guard: bool = False):
+    """backward, clip, step; returns the gradient norm as a float. With ``guard``, a non-finite
+    loss or gradient skips the step and returns False (True after a step)."""
     opt.zero_grad(set_to_none=True)
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+    if guard:
+        if not _finite(loss, norm):
+            opt.zero_grad(set_to_none=True)
+            return False
+        opt.step()
+        return True
     opt.step()
-    return float(norm) if sync else norm
+    return float(norm)
 
 
 @dataclass
@@ -175,6 +187,7 @@ class Learner:
         self.sampler = ExpertSampler(expert, self.rng)
         self.gen = torch.Generator().manual_seed(cfg.seed + 11)
         self.version = 0            # policy version = number of updates applied
+        self.skipped_steps = 0      # gradient steps refused for a non-finite loss or gradient
         self._S = torch.from_numpy(expert.states)
         self._A = torch.from_numpy(expert.actions)
 
@@ -301,6 +314,7 @@ class Learner:
             adv, returns = losses.gae(rewards * self.cfg.reward_scale, values, b.dones, last_values,
                                       self.cfg.gamma, self.cfg.gae_lambda)
         # 3. discriminator; 4. policy + encoder (and value) ----------------------------------------
+        skipped_before = self.skipped_steps
         d_stats = self._update_discriminator(b, dz)
         p_stats = self._update_policy_encoder(b, adv.reshape(b.N), returns.reshape(b.N))
         self.version += 1
@@ -315,6 +329,7 @@ class Learner:
             "rollout/steps": float(b.N),
             "rollout/episodes": float(len(b.episode_lengths)),
             "time/update_s": time.perf_counter() - t0,
+            "learner/skipped_steps": float(self.skipped_steps - skipped_before),
         })
         if len(b.episode_lengths):
             metrics["rollout/episode_length"] = float(b.episode_lengths.mean())
@@ -348,7 +363,9 @@ class Learner:
             d_loss, kl_mean, st = self._disc_loss(
                 {"obs": es[e], "actions": ea[e], "z": ez[e], "noise": noise[0, e]},
                 {"obs": b.obs[mb], "actions": b.eff_actions[mb], "z": dz[mb], "noise": noise[1, e]}, obj.beta)
-            _clip_step(self.opt_d, list(nets.disc.parameters()), d_loss, _max_norm(cfg), sync=False)
+            if not _clip_step(self.opt_d, list(nets.disc.parameters()), d_loss, _max_norm(cfg), guard=True):
+                self.skipped_steps += 1
+                continue
             obj.after_step(kl_mean)
             stats.append(st)
         return _mean_stats(stats)
@@ -376,7 +393,10 @@ class Learner:
                 self.opt_pe.zero_grad(set_to_none=True)
                 self.opt_v.zero_grad(set_to_none=True)
                 total.backward()
-                gnorm = _clip_grads((self.pe_params, self.v_params), max_norm)[0]
+                gnorm, vnorm = _clip_grads((self.pe_params, self.v_params), max_norm)
+                if not _finite(total, gnorm, vnorm):     # never step on NaN/inf: skip and count
+                    self.skipped_steps += 1
+                    continue
                 self.opt_pe.step()
                 self.opt_v.step()
                 stats.append({**st, "ppo/grad_norm": gnorm})

@@ -19,6 +19,7 @@ from common.demos import fsync_dir as _fsync_dir
 
 FORMAT = "mmgail-checkpoint-v1"
 _NAME = re.compile(r"^ckpt_(\d{8,})\.pt$")
+_TMP_PREFIX = ".tmp_"
 
 
 class CheckpointError(RuntimeError):
@@ -49,6 +50,33 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
+def remove_stray_temp_files(run_dir: str | Path) -> list[Path]:
+    """Delete the temporary files a crash in the middle of :func:`save_checkpoint` leaves behind
+    (they never carry a checkpoint name, so nothing reads them); returns what was removed."""
+    d = checkpoint_dir(run_dir)
+    if not d.is_dir():
+        return []
+    stray = [p for p in d.iterdir() if p.name.startswith(_TMP_PREFIX) and p.is_file()]
+    for p in stray:
+        p.unlink(missing_ok=True)
+    return stray
+
+
+def _prune(run_dir: str | Path, keep: int, newest: Path) -> None:
+    """Keep the ``keep`` newest READABLE checkpoints (``newest``, just written, among them); an
+    unreadable file is never counted and never deleted (it may be all that is left of a run)."""
+    kept = 0
+    for p in reversed(list_checkpoints(run_dir)):
+        if p != newest:
+            try:
+                read_checkpoint(p)
+            except CheckpointError:
+                continue
+        kept += 1
+        if kept > keep:
+            p.unlink(missing_ok=True)
+
+
 def save_checkpoint(run_dir: str | Path, iteration: int, payload: dict, *, keep: int) -> Path:
     if keep < 1:
         raise ValueError(f"keep={keep} must be >= 1")
@@ -57,7 +85,7 @@ def save_checkpoint(run_dir: str | Path, iteration: int, payload: dict, *, keep:
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     final = d / checkpoint_name(iteration)
-    tmp = d / f".tmp_{final.name}.{os.getpid()}"
+    tmp = d / f"{_TMP_PREFIX}{final.name}.{os.getpid()}"
     data = {**payload, "format": FORMAT, "iteration": int(iteration)}
     try:
         with open(tmp, "wb") as fh:
@@ -69,8 +97,7 @@ def save_checkpoint(run_dir: str | Path, iteration: int, payload: dict, *, keep:
         if tmp.exists():
             tmp.unlink()
     _fsync_dir(d)
-    for old in list_checkpoints(run_dir)[:-keep]:
-        old.unlink(missing_ok=True)
+    _prune(run_dir, keep, final)
     return final
 
 

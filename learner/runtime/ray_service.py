@@ -37,7 +37,7 @@ from learner.runtime.fleet import Fleet
 from learner.runtime.loop import StepResult, run_loop
 from learner.runtime.session import TrainingSession
 from learner.runtime.stream import (Round, TrajectoryStream, collect_async, collect_sync, expected_message_bytes,
-                                    gather_round, submit_round)
+                                    gather_round, plausibility_bounds, submit_round)
 from learner.runtime.telemetry import Telemetry
 
 __all__ = ["RayRuntimeError", "connect_ray", "expected_message_bytes", "prepare_local_ray_env", "train_ray"]
@@ -174,7 +174,8 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
         spec = s.task.spec
         wire = WireSpec(obs_dim=spec.obs_dim, act_dim=spec.act_dim, latent_dim=cfg.latent_dim,
                         num_actors=cfg.actors, num_windows=s.expert.num_windows, max_horizon=cfg.horizon,
-                        max_envs=cfg.envs_per_actor, max_bytes=expected_message_bytes(cfg, spec) * 2)
+                        max_envs=cfg.envs_per_actor, max_bytes=expected_message_bytes(cfg, spec) * 2,
+                        **plausibility_bounds(cfg, spec))
         stream = stack.enter_context(TrajectoryStream(
             wire=wire, bind_address=cfg.bind_address, curve=cfg.curve, hwm=4 * cfg.actors,
             on_reject=lambda reason: tel.rejected.labels(reason=reason).inc()))

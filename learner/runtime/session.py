@@ -16,13 +16,18 @@ from common.config import TrainConfig
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.algo.fused import should_compile
 from learner.algo.learner import Learner
-from learner.data.checkpoint import checkpoint_name, load_latest, save_checkpoint
+from learner.data.checkpoint import (checkpoint_name, list_checkpoints, load_latest, remove_stray_temp_files,
+                                     save_checkpoint)
 from learner.data.task import Task, load_task
 from learner.eval.evaluate import LoadedRun, evaluate_run
 
 
 class RunDirError(RuntimeError):
     pass
+
+
+class NonFiniteWeightsError(RunDirError):
+    """The networks hold NaN or inf: nothing is checkpointed, the saved checkpoints stay."""
 
 
 def progress_line(it: int, total: int, m: dict, sps: float) -> str:
@@ -68,13 +73,21 @@ class TrainingSession:
              log: Callable[[str], None] = print) -> "TrainingSession":
         run_dir = Path(run_dir)
         torch.set_num_threads(cfg.torch_threads)
-        if not resume and (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir()):
-            raise RunDirError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
-        task = load_task(cfg, run_dir, log=log, must_have_manifold=resume)
+        have_ckpt = bool(list_checkpoints(run_dir))
+        if not resume and (have_ckpt or (run_dir / "config.toml").exists()):
+            raise RunDirError(f"{run_dir} already holds a run ({'checkpoints' if have_ckpt else 'config.toml'}); "
+                              "pass --resume to continue it or choose another --out")
+        for tmp in remove_stray_temp_files(run_dir):
+            log(f"removed {tmp}, left by a checkpoint write that did not finish")
+        resume_from_checkpoint = resume and have_ckpt
+        task = load_task(cfg, run_dir, log=log, must_have_manifold=resume_from_checkpoint)
         expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
         learner = Learner(cfg, task.spec, expert)
         s = cls(cfg=cfg, run_dir=run_dir, task=task, expert=expert, learner=learner, log=log)
-        if resume:
+        if resume and not resume_from_checkpoint:
+            s._trim_metrics_log(0)
+            log(f"{run_dir} has no checkpoint yet: starting at iteration 0 with its saved config")
+        if resume_from_checkpoint:
             path, state = load_latest(run_dir, warn=log)
             if state.get("expert_digest") != task.train.digest():
                 raise RunDirError(f"{path}: trained on another expert set (digest differs); refusing to resume")
@@ -154,6 +167,11 @@ class TrainingSession:
         self.log(f"eval at iteration {it}: r_mse {r}  s_mse {res['s_mse']:.3e}")
 
     def checkpoint(self, iteration: int) -> Path:
+        bad = [n for n, t in self.learner.nets.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
+        if bad:
+            keep = self.last_checkpoint or "the run's existing checkpoints"
+            raise NonFiniteWeightsError(f"iteration {iteration}: non-finite weights in {', '.join(bad[:4])}"
+                                        f"{' ...' if len(bad) > 4 else ''}; not checkpointed ({keep} kept)")
         self._mlog.flush()
         self.last_checkpoint = save_checkpoint(self.run_dir, iteration, {
             "learner": self.learner.state_dict(), "config": self.cfg.to_dict(), "env_steps": self.env_steps,
@@ -164,9 +182,13 @@ class TrainingSession:
     def finish(self, done: int) -> None:
         """Checkpoint the last finished iteration unless that is already saved, then close."""
         saved = self.last_checkpoint is not None and self.last_checkpoint.name == checkpoint_name(done)
-        if done > self.start_iteration and not saved:
-            self.checkpoint(done)
-        self.close()
+        try:
+            if done > self.start_iteration and not saved:
+                self.checkpoint(done)
+        except NonFiniteWeightsError as exc:
+            self.log(f"error: {exc}")
+        finally:
+            self.close()
 
     def close(self) -> None:
         if self._mlog is not None:

@@ -13,6 +13,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
+
 from common.config import TrainConfig
 from common.trajectory import Rollout
 from common.wire import REJECT_REASONS, RejectCounter, WireError, WireSpec, decode_rollout
@@ -31,6 +33,19 @@ def expected_message_bytes(cfg: TrainConfig, spec) -> int:
     T, B = cfg.horizon, cfg.envs_per_actor
     per_step = 4 * (spec.obs_dim + spec.act_dim + 1 + cfg.latent_dim) + 8 + 1 + 8
     return T * B * per_step + 4 * B * spec.obs_dim + 4096
+
+
+def plausibility_bounds(cfg: TrainConfig, spec) -> dict[str, float]:
+    """Bounds no rollout of this task can pass (for :class:`common.wire.WireSpec`): observations
+    are positions inside the task's box (one box span of margin: the last step may leave it);
+    raw actions within 1,000 times the action clip; behaviour log-probabilities at most the
+    density peak of the narrowest policy (log-std >= ``log_std_min``) and above -1e4; epsilons are
+    standard normal (|eps| > 20 has probability ~1e-88)."""
+    low, high = np.asarray(spec.low, dtype=np.float64), np.asarray(spec.high, dtype=np.float64)
+    return {"obs_abs_max": float(np.max(np.maximum(np.abs(low), np.abs(high))) + np.max(high - low)),
+            "action_abs_max": 1e3 * max(1.0, float(spec.max_action)),
+            "logp_min": -1e4, "logp_max": float(spec.act_dim * max(1.0, -cfg.log_std_min)),
+            "eps_abs_max": 20.0}
 
 
 class TrajectoryStream:

@@ -34,6 +34,9 @@ class Telemetry:
         self.actors_alive = Gauge("mmgail_actors_alive", "Rollout actors alive", registry=r)
         self.last_checkpoint = Gauge("mmgail_last_checkpoint_timestamp_seconds",
                                      "Unix time of the last checkpoint written", registry=r)
+        self.skipped_steps = Counter("mmgail_skipped_gradient_steps_total",
+                                     "Gradient steps refused for a non-finite loss or gradient (alarm if it grows)",
+                                     registry=r)
         self.eval_r_mse = Gauge("mmgail_eval_r_mse", "Latest evaluation R-MSE (normalized)", registry=r)
         self.eval_s_mse = Gauge("mmgail_eval_s_mse", "Latest evaluation S-MSE (normalized)", registry=r)
         self._server = None
@@ -51,6 +54,8 @@ class Telemetry:
 
     def record_update(self, m: dict) -> None:
         self.iterations.inc()
+        if m.get("learner/skipped_steps"):
+            self.skipped_steps.inc(m["learner/skipped_steps"])
         self.policy_version.set(m.get("policy/version", 0))
         for term in LOSS_TERMS:
             key = "disc/loss" if term == "discriminator" else f"loss/{term}"
@@ -78,4 +83,5 @@ METRIC_NAMES = (
     "mmgail_policy_lag_versions", "mmgail_loss", "mmgail_discriminator_accuracy_ratio", "mmgail_vail_beta",
     "mmgail_vail_kl", "mmgail_reward_mean", "mmgail_update_seconds", "mmgail_env_steps_per_second",
     "mmgail_actors_alive", "mmgail_last_checkpoint_timestamp_seconds", "mmgail_eval_r_mse", "mmgail_eval_s_mse",
+    "mmgail_skipped_gradient_steps_total",
 )

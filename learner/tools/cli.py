@@ -40,6 +40,12 @@ def _parse_z(text: str) -> list[list[float]]:
 
 def cmd_train(args) -> int:
     if args.resume:
+        conflicting = [flag for flag, given in (("--config", args.config), ("--env", args.env), ("--seed", args.seed),
+                                                ("--model", args.model), ("--out", args.out),
+                                                ("--no-manifold", args.no_manifold or None)) if given is not None]
+        if conflicting:
+            raise UserError(f"--resume continues a run with its saved config; {', '.join(conflicting)} cannot change "
+                            "it (use --set for the keys that may change, or start a new run)")
         run_dir = Path(args.resume)
         cfg_file = run_dir / "config.toml"
         if not cfg_file.is_file():
@@ -110,6 +116,9 @@ def cmd_generate(args) -> int:
     if length is not None and length < 1:
         raise UserError(f"--length {length}: must be >= 1")
     out = Path(args.out) if args.out else run_dir / "generated"
+    existing = [p for p in (out.with_suffix(".npz"), out.with_suffix(".png")) if p.exists()]
+    if existing and not args.force:
+        raise UserError(f"{existing[0]} exists; pass --force to overwrite it or choose another --out")
     info = generate(run, z, steps=length, out_npz=out.with_suffix(".npz"), out_png=out.with_suffix(".png"),
                     seed=args.seed)
     print(json.dumps(info, indent=2))
@@ -189,6 +198,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--length", type=int, help="steps to generate (default: the task's episode length)")
     g.add_argument("--out", help="output path without suffix (default: RUN_DIR/generated)")
     g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--force", action="store_true", help="overwrite existing output files")
     g.set_defaults(func=cmd_generate)
 
     b = sub.add_parser("bench", help="measure throughput and memory; prints JSON")

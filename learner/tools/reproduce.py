@@ -48,7 +48,7 @@ def run_one(cfg: TrainConfig, run_dir: Path, *, address: str | None, eval_sample
     have = _trained_to(run_dir)
     t0 = time.perf_counter()
     if have < total:
-        resume = have > 0
+        resume = saved_cfg.is_file()     # a run dir with a config resumes (from iteration 0 if no checkpoint)
         log(f"[{cfg.model} seed {cfg.seed}] {'resuming at ' + str(have) if resume else 'training'} "
             f"-> {total} {'steps' if model_spec(cfg.model).trainer == 'bc' else 'iterations'} in {run_dir}")
         train(cfg, run_dir, resume=resume, address=address, log=log)
