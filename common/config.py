@@ -171,8 +171,14 @@ class TrainConfig:
     metrics_address: str = _f("127.0.0.1", "Address the /metrics endpoint binds to.", area="runtime")
     bind_address: str = _f("127.0.0.1", "Interface the learner's trajectory socket binds to (cluster mode: "
                            "an address the actors can reach).", area="runtime")
-    curve: bool = _f(False, "Encrypt and authenticate the trajectory stream with ZeroMQ CURVE (keys made per run "
-                     "and handed to the actors through Ray).", area="runtime")
+    curve: bool = _f(False, "Encrypt and authenticate the trajectory stream with ZeroMQ CURVE in local mode too "
+                     "(cluster mode always does, see allow_plain_stream): a server key and one client key per "
+                     "actor index made per run, handed to the actors through Ray; only those keys are admitted, "
+                     "and a message must come from the key of the actor it names.", area="runtime")
+    allow_plain_stream: bool = _f(False, "Cluster mode: send trajectories without CURVE (anyone who reaches the "
+                                  "socket could then inject rollouts). Only for a private network.", area="runtime")
+    allow_unauthenticated_ray: bool = _f(False, "Cluster mode: start even though RAY_AUTH_MODE=disabled (Ray's "
+                                         "token authentication off). Only for a private network.", area="runtime")
     actor_timeout_s: float = _f(120.0, "A rollout not answered within this many seconds marks its actor hung; "
                                 "it is killed and restarted.", lo=1, area="runtime")
     max_restarts: int = _f(3, "Ray restarts of a failed actor before it is replaced by a new one.",

@@ -1,7 +1,10 @@
 # Ray cluster launcher config for `ray up deploy/ray-cluster.yaml` (on-premise / SSH nodes).
 # Fill in the host names, then:
 #   ray up deploy/ray-cluster.yaml
-#   ray job submit --address http://<head>:8265 --working-dir . -- mmgail train --runtime ray --address auto --out /tmp/runs/circle
+#   ray dashboard deploy/ray-cluster.yaml &      # the dashboard listens on the head's loopback only: SSH tunnel
+#   ray job submit --address http://127.0.0.1:8265 --working-dir . -- mmgail train --runtime ray --address auto --set bind_address=0.0.0.0 --out /tmp/runs/circle
+# Cluster mode encrypts and authenticates the trajectory stream (CURVE, one key per actor) and
+# refuses to run with Ray's token authentication disabled (see README, "On a cluster").
 # The learner runs on the head node; its trajectory socket binds to `bind_address` and its
 # Prometheus endpoint listens on port 9400 (see deploy/prometheus.yml).
 cluster_name: mmgail
@@ -23,7 +26,7 @@ setup_commands:
   - echo 'export PATH=/opt/mmgail/.venv/bin:$PATH' >> ~/.bashrc
 head_start_ray_commands:
   - ray stop
-  - ray start --head --port=6379 --dashboard-host=0.0.0.0 --metrics-export-port=8080 --autoscaling-config=~/ray_bootstrap_config.yaml
+  - ray start --head --port=6379 --dashboard-host=127.0.0.1 --metrics-export-port=8080 --autoscaling-config=~/ray_bootstrap_config.yaml
 worker_start_ray_commands:
   - ray stop
   - ray start --address=$RAY_HEAD_IP:6379 --metrics-export-port=8080

@@ -17,7 +17,8 @@ cluster.add_node(num_cpus=1)
 cluster.wait_for_nodes()
 try:
     cfg = TrainConfig(runtime="ray", demos_per_mode=16, actors=8, horizon=32, minibatch=64, disc_minibatch=64,
-                      iterations=3, metrics_port=-1, checkpoint_every=100, log_every=1)
+                      iterations=3, metrics_port=-1, checkpoint_every=100, log_every=1,
+                      allow_unauthenticated_ray=True)   # a loopback test cluster without Ray's token auth
     with tempfile.TemporaryDirectory() as tmp:
         m = train_ray(cfg, tmp + "/run", address=cluster.address, log=lambda s: print(s, file=sys.stderr))
     print(json.dumps({"iteration": m["iteration"], "nodes": m["actors/nodes"]}))

@@ -65,3 +65,15 @@ def test_grafana_provisioning_points_at_the_dashboard_datasource():
     dash = json.loads((DEPLOY / "grafana" / "dashboards" / "mmgail.json").read_text())
     uids = {t["datasource"]["uid"] for p in dash["panels"] for t in p["targets"]}
     assert uids == {ds["uid"]}
+
+
+def test_manifests_keep_the_dashboard_off_public_interfaces():
+    import yaml
+    launcher = (DEPLOY / "ray-cluster.yaml").read_text()
+    assert "--dashboard-host=127.0.0.1" in launcher and "--dashboard-host=0.0.0.0" not in launcher
+    for name in ("raycluster.yaml", "rayjob.yaml"):
+        text = (DEPLOY / "kuberay" / name).read_text()
+        assert "LoadBalancer" not in text and "NodePort" not in text, name   # no external Service
+        for doc in yaml.safe_load_all(text):
+            spec = doc["spec"].get("rayClusterSpec", doc["spec"])
+            assert spec["headGroupSpec"].get("serviceType", "ClusterIP") == "ClusterIP", name

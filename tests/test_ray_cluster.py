@@ -21,3 +21,4 @@ def test_cluster_mode_spreads_actors_over_two_nodes():
     assert res["iteration"] == 3
     assert res["nodes"] == 2          # 8 actors x 0.25 CPU do not fit one 1-CPU node
     assert "cluster mode: attached to Ray" in out.stderr
+    assert "(CURVE: encrypted, one key per actor)" in out.stderr    # cluster mode authenticates the stream

@@ -36,7 +36,7 @@ def _receive_all(stream: TrajectoryStream, n: int, version: int = 6, budget_s: f
 def test_receive_validates_and_counts_rejects_through_one_counter():
     seen = []
     with TrajectoryStream(wire=SPEC, bind_address="127.0.0.1", curve=False, hwm=16, on_reject=seen.append) as st:
-        assert st.endpoint.startswith("tcp://127.0.0.1:") and st.client_keys is None
+        assert st.endpoint.startswith("tcp://127.0.0.1:") and st.client_keys(0) is None
         _push(st.endpoint, encode_rollout(make_rollout(actor=1)), b"\x00not msgpack", encode_rollout(make_rollout(actor=2)))
         got = _receive_all(st, 3)
         assert sorted(r.actor for r in got) == [1, 2]
@@ -55,22 +55,47 @@ def test_a_failed_bind_leaves_nothing_open():
     assert st._sock is None and st._ctx is None
 
 
-def test_curve_stream_hands_out_client_keys_and_accepts_the_run_client():
+def _curve_push(endpoint: str, keys: dict, *messages: bytes) -> None:
+    ctx = zmq.Context()
+    s = ctx.socket(zmq.PUSH)
+    s.curve_secretkey, s.curve_publickey, s.curve_serverkey = (keys["client_secret"], keys["client_public"],
+                                                               keys["server_public"])
+    s.setsockopt(zmq.LINGER, 500)
+    s.connect(endpoint)
+    for m in messages:
+        s.send(m)
+    s.close()
+    ctx.term()
+
+
+def test_curve_admits_only_the_run_keys_and_each_key_speaks_for_its_own_actor():
     if not zmq.has("curve"):
         pytest.skip("libzmq without CURVE")
-    with TrajectoryStream(wire=SPEC, bind_address="127.0.0.1", curve=True, hwm=4) as st:
-        keys = st.client_keys
-        ctx = zmq.Context()
-        s = ctx.socket(zmq.PUSH)
-        s.curve_secretkey, s.curve_publickey, s.curve_serverkey = (keys["client_secret"], keys["client_public"],
-                                                                   keys["server_public"])
-        s.setsockopt(zmq.LINGER, 2000)
-        s.connect(st.endpoint)
-        s.send(encode_rollout(make_rollout(actor=0)))
-        got = _receive_all(st, 1)
-        s.close()
-        ctx.term()
-        assert [r.actor for r in got] == [0]
+    with TrajectoryStream(wire=SPEC, bind_address="127.0.0.1", curve=True, hwm=16) as st:
+        k0, k1 = st.client_keys(0), st.client_keys(1)
+        assert k0["client_public"] != k1["client_public"] and k0["server_public"] == k1["server_public"]
+        _curve_push(st.endpoint, k0, encode_rollout(make_rollout(actor=0)))
+        _curve_push(st.endpoint, k1, encode_rollout(make_rollout(actor=0)))     # actor 1's key, actor 0's name
+        got = _receive_all(st, 2)
+        assert [r.actor for r in got] == [0] and st.rejects.counts()["sender"] == 1
+        # a client with a key pair of its own is refused at the handshake: nothing arrives
+        public, secret = zmq.curve_keypair()
+        _curve_push(st.endpoint, {"client_secret": secret, "client_public": public,
+                                  "server_public": k0["server_public"]}, encode_rollout(make_rollout(actor=2)))
+        late, t0 = [], time.monotonic()
+        while time.monotonic() - t0 < 1.5:          # it would arrive within milliseconds if admitted
+            late += st.receive(50, current_version=6)
+        assert late == [] and st.rejects.total == 1
+
+
+def test_receive_returns_within_its_budget_under_a_flood():
+    with TrajectoryStream(wire=SPEC, bind_address="127.0.0.1", curve=False, hwm=100000,
+                          receive_budget_s=0.05) as st:
+        _push(st.endpoint, *([b"\x00junk"] * 20000))
+        t0 = time.monotonic()
+        st.receive(1000, current_version=6)
+        assert time.monotonic() - t0 < 0.5
+        assert 0 < st.rejects.counts()["garbage"] < 20000
 
 
 class FakeFleet:
@@ -139,3 +164,18 @@ def test_real_rollouts_are_plausible_under_the_task_bounds(env):
     for _ in range(4):
         decode_rollout(encode_rollout(w.rollout(128)), wire, current_version=0)
     assert bounds["obs_abs_max"] < 10 and bounds["logp_max"] <= 20
+
+
+def test_cluster_mode_defaults_to_curve_and_refuses_ray_without_auth(monkeypatch):
+    from common.config import TrainConfig
+    from learner.runtime.ray_service import RayRuntimeError, _stream_security
+    monkeypatch.delenv("RAY_AUTH_MODE", raising=False)
+    assert _stream_security(TrainConfig(), cluster=True) is True
+    assert _stream_security(TrainConfig(allow_plain_stream=True), cluster=True) is False
+    assert _stream_security(TrainConfig(), cluster=False) is False
+    assert _stream_security(TrainConfig(curve=True), cluster=False) is True
+    monkeypatch.setenv("RAY_AUTH_MODE", "disabled")
+    with pytest.raises(RayRuntimeError, match="allow_unauthenticated_ray"):
+        _stream_security(TrainConfig(), cluster=True)
+    assert _stream_security(TrainConfig(allow_unauthenticated_ray=True), cluster=True) is True
+    assert _stream_security(TrainConfig(), cluster=False) is False      # local mode: loopback, Ray's own

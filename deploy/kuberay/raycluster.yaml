@@ -10,7 +10,8 @@ spec:
   rayVersion: "2.61.0"
   headGroupSpec:
     rayStartParams:
-      dashboard-host: "0.0.0.0"
+      dashboard-host: "0.0.0.0"   # the pod network only (KubeRay's operator submits jobs through it);
+                                  # the head Service stays ClusterIP: reach it with kubectl port-forward
       metrics-export-port: "8080"
     template:
       metadata:

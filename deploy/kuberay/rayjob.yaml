@@ -13,7 +13,8 @@ spec:
     rayVersion: "2.61.0"
     headGroupSpec:
       rayStartParams:
-        dashboard-host: "0.0.0.0"
+        dashboard-host: "0.0.0.0"   # the pod network only (the operator submits the job through it);
+                                    # the head Service stays ClusterIP: reach it with kubectl port-forward
       template:
         spec:
           containers:

@@ -14,7 +14,7 @@ class Fleet:
     """The rollout actors, their in-flight calls and their failures."""
 
     def __init__(self, cfg: TrainConfig, *, spec, expert, endpoint: str, tel: Telemetry, log,
-                 curve: dict | None = None) -> None:
+                 curve=None) -> None:
         import ray
         from actors.ray_actor import remote_actor_class
         self.ray, self.cfg, self.log, self.tel = ray, cfg, log, tel
@@ -35,7 +35,7 @@ class Fleet:
         return self.cls.options(name=None).remote(
             actor_index=i, endpoint=self.endpoint, spec=self.spec, expert=self.expert_ref,
             num_envs=self.cfg.envs_per_actor, latent_dim=self.cfg.latent_dim, seed=self.cfg.seed,
-            curve=self.curve, nice=self.cfg.actor_nice)
+            curve=self.curve(i) if self.curve else None, nice=self.cfg.actor_nice)
 
     def submit(self, i: int, weights_ref, version: int, seed_words) -> None:
         ref = self.handles[i].rollout.remote(weights_ref, version, self.cfg.horizon, seed_words)

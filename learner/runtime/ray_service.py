@@ -152,6 +152,25 @@ def _serve_metrics(tel: Telemetry, cfg: TrainConfig, log) -> int | None:
     return port
 
 
+def _stream_security(cfg: TrainConfig, cluster: bool) -> bool:
+    """Whether the trajectory stream uses CURVE: always in cluster mode (unless
+    ``allow_plain_stream``), on request in local mode (loopback only). Cluster mode also refuses
+    a Ray whose token authentication is switched off, unless ``allow_unauthenticated_ray``."""
+    if cluster and os.environ.get("RAY_AUTH_MODE", "").lower() == "disabled" and not cfg.allow_unauthenticated_ray:
+        raise RayRuntimeError("cluster mode with RAY_AUTH_MODE=disabled: anyone who reaches the cluster can run "
+                              "code on it; enable Ray's token authentication, or pass "
+                              "--set allow_unauthenticated_ray=true if the network is private")
+    return cfg.curve or (cluster and not cfg.allow_plain_stream)
+
+
+def _advertised_host(cfg: TrainConfig) -> str | None:
+    """The address actors connect to when the socket binds every interface: this node's Ray IP."""
+    if cfg.bind_address not in ("0.0.0.0", "*"):
+        return None
+    import ray
+    return ray.util.get_node_ip_address()
+
+
 def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, address: str | None = None,
               log: Callable[[str], None] = print, on_ready: Callable[[dict], None] | None = None,
               on_iteration: Callable[[int, dict], None] | None = None) -> dict:
@@ -168,6 +187,8 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
         tel = Telemetry()
         stack.callback(tel.close)
         mport = _serve_metrics(tel, cfg, log)   # first, so a busy port fails before Ray starts
+        cluster = (address or os.environ.get("RAY_ADDRESS")) is not None
+        curve = _stream_security(cfg, cluster)
         if connect_ray(cfg, address, log):
             import ray
             stack.callback(ray.shutdown)
@@ -177,13 +198,14 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
                         max_envs=cfg.envs_per_actor, max_bytes=expected_message_bytes(cfg, spec) * 2,
                         **plausibility_bounds(cfg, spec))
         stream = stack.enter_context(TrajectoryStream(
-            wire=wire, bind_address=cfg.bind_address, curve=cfg.curve, hwm=4 * cfg.actors,
+            wire=wire, bind_address=cfg.bind_address, curve=curve, hwm=4 * cfg.actors, host=_advertised_host(cfg),
             on_reject=lambda reason: tel.rejected.labels(reason=reason).inc()))
         fleet = Fleet(cfg, spec=spec, expert=s.expert, endpoint=stream.endpoint, tel=tel, log=log,
-                      curve=stream.client_keys)
+                      curve=stream.client_keys if curve else None)
         stack.callback(fleet.shutdown)
         tel.actors_alive.set(fleet.alive())
-        log(f"{cfg.actors} rollout actors streaming to {stream.endpoint}")
+        log(f"{cfg.actors} rollout actors streaming to {stream.endpoint}"
+            f"{' (CURVE: encrypted, one key per actor)' if curve else ' (plain, loopback)' if not cluster else ' (plain)'}")
         if on_ready is not None:
             on_ready({"endpoint": stream.endpoint, "metrics_port": mport, "fleet": fleet})
         metrics, done = run_loop(s, RayRunner(s, fleet, stream, tel, on_iteration))

@@ -9,6 +9,7 @@ the two ways an iteration gathers its batch from the actors.
 from __future__ import annotations
 
 import socket
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Callable
@@ -19,9 +20,10 @@ from common.config import TrainConfig
 from common.trajectory import Rollout
 from common.wire import REJECT_REASONS, RejectCounter, WireError, WireSpec, decode_rollout
 
-STREAM_REJECT_REASONS = REJECT_REASONS + ("stale",)
-"""Why the learner drops a message: the wire decoder's reasons, or ``stale`` (a rollout of an
-older policy version than the mode accepts, or a second one from the same actor in sync mode)."""
+STREAM_REJECT_REASONS = REJECT_REASONS + ("stale", "sender")
+"""Why the learner drops a message: the wire decoder's reasons, ``stale`` (a rollout of an older
+policy version than the mode accepts, or a second one from the same actor in sync mode), or
+``sender`` (with CURVE: the message names an actor index that is not the sending key's)."""
 
 
 class StreamError(RuntimeError):
@@ -48,18 +50,43 @@ def plausibility_bounds(cfg: TrainConfig, spec) -> dict[str, float]:
             "eps_abs_max": 20.0}
 
 
+class _KnownKeys:
+    """ZAP credentials: only the run's own client keys (one per actor index) may connect."""
+
+    def __init__(self, keys: set[bytes]) -> None:
+        self.keys = keys
+
+    def callback(self, domain: str, key: bytes) -> bool:
+        return key in self.keys
+
+
 class TrajectoryStream:
     """A bound PULL socket that yields validated rollouts; a context manager that closes socket and
-    context on exit, also when opening failed halfway."""
+    context on exit, also when opening failed halfway.
+
+    With ``curve``, the stream is encrypted and authenticated: a server key pair and one client key
+    pair per actor index are made for the run, a ZAP handler admits only those client keys, and a
+    message is accepted only from the key of the actor index it names."""
 
     def __init__(self, *, wire: WireSpec, bind_address: str, curve: bool, hwm: int,
-                 on_reject: Callable[[str], None] | None = None) -> None:
+                 on_reject: Callable[[str], None] | None = None, host: str | None = None,
+                 receive_budget_s: float = 0.25) -> None:
         self.wire, self.bind_address, self.curve, self.hwm = wire, bind_address, curve, hwm
         self.rejects = RejectCounter(STREAM_REJECT_REASONS)
         self._on_reject = on_reject
-        self._ctx = self._sock = None
+        self._host, self.receive_budget_s = host, receive_budget_s
+        self._ctx = self._sock = self._auth = None
         self.endpoint: str | None = None
-        self.client_keys: dict | None = None   # what the actors need for CURVE (None without it)
+        self._server_public: bytes | None = None
+        self._clients: dict[int, tuple[bytes, bytes]] = {}
+        self._actor_of_key: dict[str, int] = {}
+
+    def client_keys(self, actor: int) -> dict | None:
+        """What actor ``actor`` needs to connect (None without CURVE)."""
+        if not self.curve:
+            return None
+        public, secret = self._clients[actor]
+        return {"server_public": self._server_public, "client_public": public, "client_secret": secret}
 
     def __enter__(self) -> "TrajectoryStream":
         try:
@@ -83,17 +110,21 @@ class TrajectoryStream:
         sock.setsockopt(zmq.LINGER, 0)
         if self.curve:
             if not zmq.has("curve"):
-                raise StreamError("curve=true but this libzmq was built without CURVE support")
-            server_public, server_secret = zmq.curve_keypair()
-            client_public, client_secret = zmq.curve_keypair()
+                raise StreamError("CURVE was asked for but this libzmq was built without CURVE support")
+            from zmq.auth.thread import ThreadAuthenticator
+            self._server_public, server_secret = zmq.curve_keypair()
+            self._clients = {i: zmq.curve_keypair() for i in range(self.wire.num_actors)}
+            self._actor_of_key = {pub.decode("ascii"): i for i, (pub, _) in self._clients.items()}
+            self._auth = ThreadAuthenticator(self._ctx)
+            self._auth.start()
+            self._auth.configure_curve_callback("*", credentials_provider=_KnownKeys(
+                {pub for pub, _ in self._clients.values()}))
             sock.curve_server = True
             sock.curve_secretkey = server_secret
-            sock.curve_publickey = server_public
-            self.client_keys = {"server_public": server_public, "client_public": client_public,
-                                "client_secret": client_secret}
+            sock.curve_publickey = self._server_public
         port = sock.bind_to_random_port(f"tcp://{self.bind_address}")
-        host = (self.bind_address if self.bind_address not in ("0.0.0.0", "*")
-                else socket.gethostbyname(socket.gethostname()))
+        host = self._host or (self.bind_address if self.bind_address not in ("0.0.0.0", "*")
+                              else socket.gethostbyname(socket.gethostname()))
         self.endpoint = f"tcp://{host}:{port}"
 
     def reject(self, reason: str) -> None:
@@ -102,23 +133,34 @@ class TrajectoryStream:
             self._on_reject(reason)
 
     def receive(self, timeout_ms: int, *, current_version: int) -> list[Rollout]:
-        """Every message waiting (after up to ``timeout_ms`` for the first), decoded and
-        validated; bad ones are counted and dropped."""
+        """The messages waiting (after up to ``timeout_ms`` for the first), decoded and validated;
+        bad ones are counted and dropped. Returns after ``receive_budget_s`` at the latest, so a
+        flood cannot keep the learner here."""
         import zmq
         out: list[Rollout] = []
         if self._sock.poll(timeout_ms) == 0:
             return out
-        while True:
+        deadline = time.monotonic() + self.receive_budget_s
+        while time.monotonic() < deadline:
             try:
-                buf = self._sock.recv(zmq.NOBLOCK, copy=True)
+                frame = self._sock.recv(zmq.NOBLOCK, copy=False)
             except zmq.Again:
                 return out
             try:
-                out.append(decode_rollout(buf, self.wire, current_version=current_version))
+                r = decode_rollout(frame.bytes, self.wire, current_version=current_version)
             except WireError as exc:
                 self.reject(exc.reason)
+                continue
+            if self.curve and self._actor_of_key.get(frame.get("User-Id")) != r.actor:
+                self.reject("sender")
+                continue
+            out.append(r)
+        return out
 
     def close(self) -> None:
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
         if self._sock is not None:
             self._sock.close(linger=0)
             self._sock = None
