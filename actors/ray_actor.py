@@ -22,14 +22,14 @@ SEND_TIMEOUT_MS = 120_000
 class RolloutActor:
     """Plain class; :func:`remote_actor_class` turns it into a Ray actor."""
 
-    def __init__(self, *, actor_index: int, endpoint: str, spec, expert, num_envs: int, latent_dim: int,
+    def __init__(self, *, actor_index: int, endpoint: str, spec=None, expert=None, num_envs: int, latent_dim: int,
                  seed: int, curve: dict | None = None, nice: int = 0) -> None:
         import zmq
         if nice:
             os.nice(nice)
         self.actor_index = actor_index
-        self.worker = RolloutWorker(spec=spec, expert=expert, num_envs=num_envs, latent_dim=latent_dim,
-                                    actor_index=actor_index, seed=seed)
+        self._worker_args = dict(num_envs=num_envs, latent_dim=latent_dim, actor_index=actor_index, seed=seed)
+        self.worker = None if spec is None else RolloutWorker(spec=spec, expert=expert, **self._worker_args)
         self._ctx = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.PUSH)
         self._sock.setsockopt(zmq.SNDHWM, SEND_HWM)
@@ -47,8 +47,20 @@ class RolloutActor:
         except Exception:   # outside Ray (tests of the plain class)
             self._node = None
 
-    def rollout(self, weights: dict, version: int, horizon: int, seed_words: list[int] | None) -> dict:
+    def rollout(self, weights: dict, version: int, horizon: int, seed_words: list[int] | None,
+                task: list | None = None) -> dict:
+        """One rollout with ``weights`` (of ``version``), streamed to the learner. ``task`` is
+        ``[ref]`` of {"spec", "expert"} in the object store, read on the first call after the actor
+        (re)started: it travels with every call, so it never sits among the constructor's
+        arguments, which Ray cannot keep for restarts (ray-project/ray#53727)."""
         t0 = time.perf_counter()
+        if self.worker is None:
+            if task is None:
+                raise RuntimeError("RolloutActor.rollout: no environment yet and no task given")
+            import ray
+            shared = ray.get(task[0])
+            self.worker = RolloutWorker(spec=shared["spec"], expert=shared["expert"], **self._worker_args)
+            self._version = -1
         if version != self._version:
             self.worker.set_weights(weights, version)
             self._version = version

@@ -159,3 +159,39 @@ def test_generate_refuses_to_overwrite_without_force(tmp_path, capsys):
     assert "--force" in capsys.readouterr().err
     assert main(["generate", str(out), "--z", "0,0", "--out", str(demo), "--force"]) == 0
     assert np.load(demo.with_suffix(".npz"))["positions"].shape[0] == 1
+
+
+def test_a_second_sigterm_stops_a_long_iteration_at_once(tmp_path):
+    """The first SIGTERM asks for a stop after the iteration; during a very long iteration a
+    second one ends the run at once (nothing half-done is saved)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "long"
+    proc = subprocess.Popen([sys.executable, "-m", "learner.tools.cli", "train", "--runtime", "inline", "--out", str(out),
+                             "--iterations", "2", "--set", "demos_per_mode=8", "--set", "actors=2",
+                             "--set", "horizon=400000", "--metrics-port", "-1"],
+                            cwd=root, env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in proc.stdout:               # wait until the first (very long) iteration runs
+            if line.startswith("task circle"):
+                break
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)
+        time.sleep(1.0)
+        assert proc.poll() is None             # the first one only asks
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        rest, _ = proc.communicate(timeout=20)
+        assert time.monotonic() - t0 < 10
+        assert proc.returncode == 0 and "interrupted" in rest
+        assert not (out / "checkpoints").exists() or not any((out / "checkpoints").glob("ckpt_*.pt"))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -77,3 +77,31 @@ def test_manifests_keep_the_dashboard_off_public_interfaces():
         for doc in yaml.safe_load_all(text):
             spec = doc["spec"].get("rayClusterSpec", doc["spec"])
             assert spec["headGroupSpec"].get("serviceType", "ClusterIP") == "ClusterIP", name
+
+
+def test_gauges_without_a_measurement_have_no_sample():
+    from prometheus_client import generate_latest
+    tel = Telemetry()
+    text = generate_latest(tel.registry).decode()
+    samples = {line.split(" ")[0] for line in text.splitlines() if line and not line.startswith("#")}
+    for name in ("mmgail_eval_r_mse", "mmgail_eval_s_mse", "mmgail_last_checkpoint_timestamp_seconds",
+                 "mmgail_policy_lag_versions"):
+        assert name not in samples, name          # "not measured yet" is not a 0
+        assert f"# TYPE {name} gauge" in text      # but the metric is declared
+    tel.record_update({"eval/r_mse": None, "eval/s_mse": 0.002, "policy/lag": 1.0})
+    text = generate_latest(tel.registry).decode()
+    assert "mmgail_eval_s_mse 0.002" in text and "mmgail_policy_lag_versions 1.0" in text
+    assert not any(line.startswith("mmgail_eval_r_mse ") for line in text.splitlines())
+
+
+def test_committed_results_carry_no_machine_paths():
+    import re
+    import subprocess
+    files = subprocess.run(["git", "ls-files", "docs", "README.md"], cwd=DEPLOY.parent, capture_output=True,
+                           text=True).stdout.split()
+    bad = []
+    for f in files:
+        if f.endswith((".json", ".md")):
+            text = (DEPLOY.parent / f).read_text()
+            bad += [f"{f}: {m}" for m in re.findall(r'"(/(?:work|root|home|tmp)/[^"]*)"', text)]
+    assert bad == []

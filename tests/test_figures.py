@@ -157,3 +157,19 @@ def test_figures_are_closed(tmp_path):
         plot_generated(tmp_path / "b.png", [np.zeros((3, 2))], ["x", "y"], "t")
     assert len(plt.get_fignums()) == before
     assert figures.matplotlib.get_backend().lower() == "agg"
+
+
+@pytest.mark.parametrize("n, legend", [(3, True), (256, False)])
+def test_generated_plot_stays_readable_for_many_codes(tmp_path, monkeypatch, n, legend):
+    from learner.eval import figures
+    seen = []
+    real_save = figures._save
+    monkeypatch.setattr(figures, "_save", lambda fig, path: (seen.append(fig), real_save(fig, path)))
+    rng = np.random.default_rng(0)
+    plot_generated(tmp_path / "g.png", [np.cumsum(rng.normal(size=(20, 2)), 0) for _ in range(n)],
+                   [f"z={i}" for i in range(n)], "codes")
+    fig = seen[0]
+    main_ax = fig.axes[0]
+    assert (main_ax.get_legend() is not None) == legend
+    assert len(fig.axes) == (1 if legend else 2)          # a colorbar instead of a 256-entry legend
+    assert (tmp_path / "g.png").stat().st_size > 1000

@@ -309,3 +309,18 @@ def test_a_start_up_failure_after_the_stream_and_metrics_started_leaks_neither(r
     with _socket.socket() as again:      # the metrics server let its port go
         again.bind(("127.0.0.1", port))
     assert ray_cluster.is_initialized()  # a cluster it did not start is left running
+
+
+def test_a_local_mode_start_prints_no_ray_errors_or_warnings(tmp_path):
+    """A normal local-mode run: our own lines only (the actors' constructor arguments stay out of
+    the object store, and Ray's notice about the deliberately disabled token auth is filtered)."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop("RAY_ADDRESS", None)
+    out = subprocess.run([sys.executable, "-m", "learner.tools.cli", "train", "--out", str(tmp_path / "r"),
+                          "--iterations", "2", "--metrics-port", "-1", "--set", "demos_per_mode=16",
+                          "--set", "horizon=32", "--set", "disc_minibatch=64"],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-2000:]
+    noisy = [line for line in out.stderr.splitlines() if line.strip()]
+    assert noisy == [], noisy
+    assert "streaming to tcp://127.0.0.1:" in out.stdout

@@ -223,7 +223,7 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
                 cover_samples.append(scores.align(block[i], len(gts[i])))
     s_mse = acc_s.mean()
     result: dict = {
-        "checkpoint": str(run.checkpoint) if run.checkpoint is not None else None,
+        "checkpoint": _rel(run.checkpoint, run.run_dir) if run.checkpoint is not None else None,
         "iteration": run.iteration, "env": cfg.env,
         "heldout_trajectories": n_gt, "samples": K, "deterministic_policy": det,
         "model": cfg.model,
@@ -254,9 +254,21 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
                                                        figures_dir=figures_dir)
 
     if figures_dir is not None:
-        result["figures"] = _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high,
-                                     figures_dir, rng)
+        paths = _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, figures_dir, rng)
+        result["figures"] = [_rel(f, run.run_dir) for f in paths]
+    if "interpolation" in result and "figures" in result["interpolation"]:
+        result["interpolation"]["figures"] = [_rel(f, run.run_dir) for f in result["interpolation"]["figures"]]
     return result
+
+
+def _rel(path, run_dir: Path) -> str:
+    """A path as the JSON output names it: relative to the run directory when inside it (no
+    machine-specific prefix in results that get shared or committed)."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(Path(run_dir).resolve()))
+    except ValueError:
+        return str(p)
 
 
 def motion_interpolation(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, starts: np.ndarray,

@@ -141,6 +141,10 @@ def _check_mode_names(mode_names, modes: np.ndarray | None) -> None:
         raise ValueError(f"modes go up to {top} but only {len(mode_names)} mode_names were given")
 
 
+LEGEND_MAX = 12
+"""More distinct labels than this get a colorbar instead of a legend."""
+
+
 def _colour(i: int):
     return _TAB10(i % 10)
 
@@ -384,7 +388,9 @@ def plot_generated(
     *,
     project: Callable | None = None,
 ) -> None:
-    """Generated trajectories, one colour per distinct label (tab10, first-seen order)."""
+    """Generated trajectories, one colour per distinct label (tab10, first-seen order). Up to
+    ``LEGEND_MAX`` labels get a legend; beyond that the colour runs along a colormap in label order
+    with a colorbar, so the plot stays readable for any number of codes."""
     t = _traj_list(trajs, "trajs")
     if labels is None:
         labels = ["generated"] * len(t)
@@ -400,11 +406,17 @@ def plot_generated(
     xy, ax_labels = _projector(t, project)
     with new_figure(path, figsize=(6.4, 5.2)) as (fig, ax):
         alpha = 0.9 if len(t) <= 50 else 0.5
+        many = len(order) > LEGEND_MAX
+        cmap = matplotlib.colormaps["viridis"]
         for traj, lab in zip(t, labels):
             x, y = xy(traj)
-            colour = _colour(order[lab])
+            colour = cmap(order[lab] / max(1, len(order) - 1)) if many else _colour(order[lab])
             ax.plot(x, y, color=colour, lw=1.2, alpha=alpha)
             ax.plot(x[:1], y[:1], "o", color=colour, ms=2.5)
-        handles = [Line2D([], [], color=_colour(i), lw=1.6, label=lab) for lab, i in order.items()]
         _finish(ax, title, ax_labels, equal=t[0].shape[1] >= 2)
-        ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.8)
+        if many:
+            bar = fig.colorbar(ScalarMappable(Normalize(0, len(order) - 1), cmap), ax=ax, fraction=0.046, pad=0.04)
+            bar.set_label(f"code index (0 = {list(order)[0]}, {len(order) - 1} = {list(order)[-1]})", fontsize=7)
+        else:
+            handles = [Line2D([], [], color=_colour(i), lw=1.6, label=lab) for lab, i in order.items()]
+            ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.8)

@@ -19,8 +19,7 @@ class Fleet:
         from actors.ray_actor import remote_actor_class
         self.ray, self.cfg, self.log, self.tel = ray, cfg, log, tel
         self.cls = remote_actor_class(num_cpus=cfg.actor_num_cpus, max_restarts=cfg.max_restarts)
-        self.expert_ref = ray.put(expert)
-        self.spec = spec
+        self.task_ref = ray.put({"spec": spec, "expert": expert})   # alive for the whole run (actor restarts)
         self.endpoint = endpoint
         self.curve = curve
         self.handles = [self._new(i) for i in range(cfg.actors)]
@@ -33,12 +32,12 @@ class Fleet:
 
     def _new(self, i: int):
         return self.cls.options(name=None).remote(
-            actor_index=i, endpoint=self.endpoint, spec=self.spec, expert=self.expert_ref,
+            actor_index=i, endpoint=self.endpoint,
             num_envs=self.cfg.envs_per_actor, latent_dim=self.cfg.latent_dim, seed=self.cfg.seed,
             curve=self.curve(i) if self.curve else None, nice=self.cfg.actor_nice)
 
     def submit(self, i: int, weights_ref, version: int, seed_words) -> None:
-        ref = self.handles[i].rollout.remote(weights_ref, version, self.cfg.horizon, seed_words)
+        ref = self.handles[i].rollout.remote(weights_ref, version, self.cfg.horizon, seed_words, [self.task_ref])
         self.inflight[ref] = (i, time.monotonic())
 
     def busy(self, i: int) -> bool:

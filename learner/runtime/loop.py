@@ -21,8 +21,8 @@ from learner.runtime.session import TrainingSession
 
 class StopFlag:
     """Set by SIGTERM/SIGINT; the loop finishes its iteration, checkpoints and exits. A second
-    Ctrl-C raises KeyboardInterrupt at once (the loop still checkpoints the last finished
-    iteration)."""
+    signal (either kind) raises KeyboardInterrupt at once, even in the middle of a long iteration:
+    the loop then checkpoints the last FINISHED iteration and exits."""
 
     def __init__(self) -> None:
         self.set = False
@@ -35,7 +35,7 @@ class StopFlag:
         return self
 
     def _handle(self, signum, frame) -> None:
-        if self.set and signum == signal.SIGINT:   # a second Ctrl-C: stop now
+        if self.set:                               # a second SIGINT or SIGTERM: stop now
             raise KeyboardInterrupt
         self.set = True
 

@@ -54,6 +54,10 @@ def prepare_local_ray_env() -> None:
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 
+def _drop_local_auth_notice(record) -> bool:
+    return not str(record.msg).startswith("Token authentication is disabled for this Ray cluster")
+
+
 def connect_ray(cfg: TrainConfig, address: str | None, log) -> bool:
     """Start (local mode) or attach to (cluster mode) Ray. Returns True if we started it."""
     if address is None:
@@ -64,6 +68,10 @@ def connect_ray(cfg: TrainConfig, address: str | None, log) -> bool:
     if ray.is_initialized():
         return False
     if address is None:
+        import logging
+        # local mode switches token auth off on purpose (every port is on 127.0.0.1; see
+        # prepare_local_ray_env); Ray's warning about it is the one line of known noise dropped
+        logging.getLogger("ray._private.node").addFilter(_drop_local_auth_notice)
         ray.init(num_cpus=cfg.ray_num_cpus, include_dashboard=False, log_to_driver=True,
                  configure_logging=True, logging_level="warning")
         log(f"local mode: started a single-node Ray with num_cpus={cfg.ray_num_cpus} on 127.0.0.1")

@@ -7,6 +7,30 @@ refer to them, and a test checks that every name they use is defined in :data:`M
 from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, start_http_server
+from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.registry import Collector
+
+
+class OptionalGauge(Collector):
+    """A gauge that has no sample until it is first set, so "not measured yet" is not a 0 that
+    looks like a result (for evaluation scores, the last checkpoint time, the policy lag)."""
+
+    def __init__(self, name: str, documentation: str, *, registry: CollectorRegistry) -> None:
+        self.name, self.documentation = name, documentation
+        self.value: float | None = None
+        registry.register(self)
+
+    def set(self, value: float) -> None:
+        self.value = float(value)
+
+    def collect(self):
+        family = GaugeMetricFamily(self.name, self.documentation)
+        if self.value is not None:
+            family.add_metric([], self.value)
+        yield family
+
+    def describe(self):
+        yield GaugeMetricFamily(self.name, self.documentation)
 
 LOSS_TERMS = ("ppo", "value", "entropy", "cvae_nll", "cvae_kl", "contrastive", "total", "discriminator")
 
@@ -22,8 +46,8 @@ class Telemetry:
         self.actor_restarts = Counter("mmgail_actor_restarts_total", "Rollout actors restarted or replaced",
                                       ["actor"], registry=r)
         self.policy_version = Gauge("mmgail_policy_version", "Current policy version", registry=r)
-        self.policy_lag = Gauge("mmgail_policy_lag_versions", "Mean policy lag of the last batch (versions)",
-                                registry=r)
+        self.policy_lag = OptionalGauge("mmgail_policy_lag_versions", "Mean policy lag of the last batch (versions)",
+                                        registry=r)
         self.loss = Gauge("mmgail_loss", "Loss terms of the last update", ["term"], registry=r)
         self.disc_acc = Gauge("mmgail_discriminator_accuracy_ratio", "Discriminator accuracy", ["side"], registry=r)
         self.vail_beta = Gauge("mmgail_vail_beta", "VAIL Lagrange multiplier beta", registry=r)
@@ -32,13 +56,13 @@ class Telemetry:
         self.update_seconds = Gauge("mmgail_update_seconds", "Duration of the last learner update", registry=r)
         self.steps_per_second = Gauge("mmgail_env_steps_per_second", "End-to-end env steps per second", registry=r)
         self.actors_alive = Gauge("mmgail_actors_alive", "Rollout actors alive", registry=r)
-        self.last_checkpoint = Gauge("mmgail_last_checkpoint_timestamp_seconds",
-                                     "Unix time of the last checkpoint written", registry=r)
+        self.last_checkpoint = OptionalGauge("mmgail_last_checkpoint_timestamp_seconds",
+                                             "Unix time of the last checkpoint written", registry=r)
         self.skipped_steps = Counter("mmgail_skipped_gradient_steps_total",
                                      "Gradient steps refused for a non-finite loss or gradient (alarm if it grows)",
                                      registry=r)
-        self.eval_r_mse = Gauge("mmgail_eval_r_mse", "Latest evaluation R-MSE (normalized)", registry=r)
-        self.eval_s_mse = Gauge("mmgail_eval_s_mse", "Latest evaluation S-MSE (normalized)", registry=r)
+        self.eval_r_mse = OptionalGauge("mmgail_eval_r_mse", "Latest evaluation R-MSE (normalized)", registry=r)
+        self.eval_s_mse = OptionalGauge("mmgail_eval_s_mse", "Latest evaluation S-MSE (normalized)", registry=r)
         self._server = None
 
     def serve(self, port: int, addr: str = "127.0.0.1"):
@@ -72,8 +96,9 @@ class Telemetry:
             self.steps_per_second.set(m["throughput/steps_per_s"])
         if "policy/lag" in m:
             self.policy_lag.set(m["policy/lag"])
-        if "eval/r_mse" in m:
+        if m.get("eval/r_mse") is not None:
             self.eval_r_mse.set(m["eval/r_mse"])
+        if m.get("eval/s_mse") is not None:
             self.eval_s_mse.set(m["eval/s_mse"])
 
 
