@@ -169,8 +169,9 @@ def test_sigkill_then_resume_continues_iteration_count(ray_cluster, tmp_path):
     run = tmp_path / "r"
     base = [sys.executable, "-m", "learner.tools.cli", "train", "--runtime", "ray", "--address", address,
             "--metrics-port", "-1"]
+    # attaching by address is cluster mode: the test cluster has Ray's token auth off (loopback)
     sets = ["--set", "demos_per_mode=16", "--set", "horizon=32", "--set", "checkpoint_every=2",
-            "--set", "disc_minibatch=64"]
+            "--set", "disc_minibatch=64", "--set", "allow_unauthenticated_ray=true"]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(base + ["--out", str(run), "--iterations", "200", *sets], cwd=ROOT, env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -190,7 +191,8 @@ def test_sigkill_then_resume_continues_iteration_count(ray_cluster, tmp_path):
             proc.kill()
     last = max(int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("ckpt_*.pt"))
     target = last + 3
-    done = subprocess.run(base + ["--resume", str(run), "--iterations", str(target)], cwd=ROOT, env=env,
+    done = subprocess.run(base + ["--resume", str(run), "--iterations", str(target),
+                                  "--set", "allow_unauthenticated_ray=true"], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     its = [x["iteration"] for x in _lines(run)]

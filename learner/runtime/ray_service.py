@@ -189,14 +189,14 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
     Whatever started (metrics server, Ray in local mode, the socket, the actors) is stopped on the
     way out, also when start-up fails halfway.
     """
+    cluster = (address or os.environ.get("RAY_ADDRESS")) is not None
+    curve = _stream_security(cfg, cluster)      # before anything is written or started
     with ExitStack() as stack:
         s = TrainingSession.open(cfg, run_dir, resume=resume, runtime=f"ray ({cfg.mode})", log=log)
         stack.callback(s.close)
         tel = Telemetry()
         stack.callback(tel.close)
         mport = _serve_metrics(tel, cfg, log)   # first, so a busy port fails before Ray starts
-        cluster = (address or os.environ.get("RAY_ADDRESS")) is not None
-        curve = _stream_security(cfg, cluster)
         if connect_ray(cfg, address, log):
             import ray
             stack.callback(ray.shutdown)
