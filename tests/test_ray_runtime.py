@@ -283,6 +283,7 @@ def test_busy_metrics_port_is_a_clear_error_before_ray_starts(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert f"127.0.0.1:{port}" in err and "--metrics-port" in err and "Traceback" not in err
+    assert not (tmp_path / "r").exists()      # nothing written: the same command works once the port is free
 
 
 def test_a_start_up_failure_after_the_stream_and_metrics_started_leaks_neither(ray_cluster, tmp_path, monkeypatch):

@@ -192,11 +192,11 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
     cluster = (address or os.environ.get("RAY_ADDRESS")) is not None
     curve = _stream_security(cfg, cluster)      # before anything is written or started
     with ExitStack() as stack:
-        s = TrainingSession.open(cfg, run_dir, resume=resume, runtime=f"ray ({cfg.mode})", log=log)
-        stack.callback(s.close)
         tel = Telemetry()
         stack.callback(tel.close)
-        mport = _serve_metrics(tel, cfg, log)   # first, so a busy port fails before Ray starts
+        mport = _serve_metrics(tel, cfg, log)   # first: a busy port fails before the run dir is written
+        s = TrainingSession.open(cfg, run_dir, resume=resume, runtime=f"ray ({cfg.mode})", log=log)
+        stack.callback(s.close)
         if connect_ray(cfg, address, log):
             import ray
             stack.callback(ray.shutdown)
