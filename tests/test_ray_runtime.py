@@ -327,3 +327,30 @@ def test_a_local_mode_start_prints_no_ray_errors_or_warnings(tmp_path):
     noisy = [line for line in out.stderr.splitlines() if line.strip()]
     assert noisy == [], noisy
     assert "streaming to tcp://127.0.0.1:" in out.stdout
+
+
+def test_sigkill_of_a_local_mode_learner_leaves_no_ray_process(tmp_path):
+    """Local mode: the learner starts Ray itself; SIGKILL it mid-run and, 10 s later, none of the
+    processes of its tree (Ray's and the actors') is left running (checked by PID and start time)."""
+    from learner.runtime.watchdog import alive, process_tree
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop("RAY_ADDRESS", None)
+    proc = subprocess.Popen([sys.executable, "-m", "learner.tools.cli", "train", "--out", str(tmp_path / "r"),
+                             "--iterations", "500", "--metrics-port", "-1", "--set", "demos_per_mode=16",
+                             "--set", "horizon=32", "--set", "disc_minibatch=64"],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        for line in proc.stdout:
+            if line.startswith("it "):           # training runs: Ray, actors and watchdog are up
+                break
+        time.sleep(2.0)
+        tree = process_tree(proc.pid)
+        assert len(tree) >= 8                    # raylet, gcs, agents, 8 actors, the watchdog
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    time.sleep(10)
+    left = [pid for pid, start in tree.items() if alive(pid, start)]
+    assert left == [], left

@@ -39,6 +39,7 @@ from learner.runtime.session import TrainingSession
 from learner.runtime.stream import (Round, TrajectoryStream, collect_async, collect_sync, expected_message_bytes,
                                     gather_round, plausibility_bounds, submit_round)
 from learner.runtime.telemetry import Telemetry
+from learner.runtime.watchdog import start_watchdog, stop_watchdog
 
 __all__ = ["RayRuntimeError", "connect_ray", "expected_message_bytes", "prepare_local_ray_env", "train_ray"]
 
@@ -199,6 +200,7 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
         stack.callback(s.close)
         if connect_ray(cfg, address, log):
             import ray
+            stack.callback(stop_watchdog, start_watchdog())   # runs after ray.shutdown (LIFO)
             stack.callback(ray.shutdown)
         spec = s.task.spec
         wire = WireSpec(obs_dim=spec.obs_dim, act_dim=spec.act_dim, latent_dim=cfg.latent_dim,
