@@ -59,23 +59,23 @@ class TrainConfig:
     # --- data and environment -------------------------------------------------------------
     env: str = _f("circle", "Task: 'circle', 'traffic', 'motion', or a path to a demonstrations .npz file.",
                   area="data")
-    demos_per_mode: int = _f(1024, "Expert demonstrations generated per mode (built-in tasks).", lo=1, area="data")
+    demos_per_mode: int = _f(1024, "Expert demonstrations generated per mode (built-in tasks).", lo=1, hi=1000000, area="data")
     demo_seed: int = _f(0, "Seed of the generated training expert set (built-in tasks).", lo=0, area="data")
     heldout_seed: int = _f(1_000_003, "Seed of the generated held-out expert set used only by evaluation.",
                            lo=0, area="data")
     heldout_fraction: float = _f(
         0.1, "Share of a user's .npz trajectories kept out of training for evaluation.", lo=0.0, hi=0.5, area="data")
-    max_steps: int = _f(0, "Episode length cap for a user's demos; 0 = longest demonstration.", lo=0, area="data")
+    max_steps: int = _f(0, "Episode length cap for a user's demos; 0 = longest demonstration.", lo=0, hi=1000000, area="data")
     # --- motion task (env = 'motion') -----------------------------------------------------
     motion_source: str = _f("procedural", "Pose data of the motion task: 'procedural' (built-in walk/run "
                             "generator), an AMASS .npz or BVH file, or a directory of them.", area="motion")
     motion_clips_per_mode: int = _f(300, "Procedural clips generated per gait (walk, run); the paper used 3,974 "
-                                    "real clips per mode.", lo=1, area="motion")
-    motion_clip_frames: int = _f(128, "Frames of each procedural clip.", lo=8, area="motion")
+                                    "real clips per mode.", lo=1, hi=1000000, area="motion")
+    motion_clip_frames: int = _f(128, "Frames of each procedural clip.", lo=8, hi=1000000, area="motion")
     motion_fps: float = _f(30.0, "Frame rate the motion data is resampled to (and BVH output uses).",
                            lo=1.0, hi=1000.0, area="motion")
     motion_segment: int = _f(256, "Longest expert trajectory (frames); longer clips are cut into segments.",
-                             lo=8, area="motion")
+                             lo=8, hi=1000000, area="motion")
     motion_manifold: bool = _f(True, "Imitate on the learned motion manifold; false = directly on the 63-dim "
                                "poses (the paper's 'w/o manifold' ablation).", area="motion")
     motion_margin: float = _f(0.1, "Valid region of the manifold: the box of the encoded training frames widened "
@@ -98,10 +98,10 @@ class TrainConfig:
     cvae_bc_iterations: int = _f(100_000, "cvae-bc: gradient steps (the paper's 100,000; each reads whole "
                                  "trajectories through the GRU, far slower per step than bc on a CPU).",
                                  lo=1, area="model")
-    bc_batch: int = _f(256, "bc: expert (s, a) pairs per gradient step (the paper's 256).", lo=1, area="model")
+    bc_batch: int = _f(256, "bc: expert (s, a) pairs per gradient step (the paper's 256).", lo=1, hi=1000000, area="model")
     cvae_bc_trajectories: int = _f(16, "cvae-bc: whole expert trajectories per gradient step (the GRU reads each "
                                    "one end to end; on a CPU its cost grows with their length, hardly with "
-                                   "their number).", lo=1, area="model")
+                                   "their number).", lo=1, hi=100000, area="model")
     bc_lr: float = _f(1e-3, "bc / cvae-bc: Adam step size.", lo=0, lo_open=True, hi=1, area="model")
     gru_hidden: int = _f(128, "cvae-bc: hidden units of the 2-layer bidirectional GRU trajectory encoder.",
                          lo=4, hi=4096, area="model")
@@ -111,11 +111,11 @@ class TrainConfig:
     # --- rollout ------------------------------------------------------------------------
     actors: int = _f(8, "Rollout workers (Ray actors in the ray runtime).", lo=1, hi=1024, area="algorithm")
     envs_per_actor: int = _f(1, "Environments each worker steps in one batch.", lo=1, hi=4096, area="algorithm")
-    horizon: int = _f(128, "Steps each environment contributes per iteration (PPO horizon).", lo=1, area="algorithm")
+    horizon: int = _f(128, "Steps each environment contributes per iteration (PPO horizon).", lo=1, hi=100000, area="algorithm")
     # --- networks -----------------------------------------------------------------------
     latent_dim: int = _f(2, "Dimension of the latent code z.", lo=1, hi=64, area="algorithm")
     hidden: int = _f(128, "Hidden units of every MLP (3 layers, ReLU).", lo=4, hi=4096, area="algorithm")
-    window: int = _f(4, "Length (steps of (s, a)) of the expert windows the encoder reads.", lo=1, area="algorithm")
+    window: int = _f(4, "Length (steps of (s, a)) of the expert windows the encoder reads.", lo=1, hi=1000, area="algorithm")
     log_std_init: float = _f(-0.5, "Initial log standard deviation of the Gaussian policy.",
                              lo=-10, hi=2, area="algorithm")
     log_std_min: float = _f(-5.0, "Lower clamp of the policy log standard deviation.", lo=-20, hi=0, area="algorithm")
@@ -123,8 +123,8 @@ class TrainConfig:
     lr: float = _f(1e-4, "Adam step size of the joint policy+encoder optimizer.",
                    lo=0, lo_open=True, hi=1, area="algorithm")
     value_lr: float = _f(1e-4, "Adam step size of the value network.", lo=0, lo_open=True, hi=1, area="algorithm")
-    epochs: int = _f(4, "PPO epochs over each batch.", lo=1, area="algorithm")
-    minibatch: int = _f(64, "PPO minibatch size (samples).", lo=1, area="algorithm")
+    epochs: int = _f(4, "PPO epochs over each batch.", lo=1, hi=10000, area="algorithm")
+    minibatch: int = _f(64, "PPO minibatch size (samples).", lo=1, hi=10000000, area="algorithm")
     clip: float = _f(0.2, "PPO ratio clip.", lo=0, lo_open=True, hi=1, area="algorithm")
     gamma: float = _f(0.99, "Discount factor.", lo=0, hi=1, area="algorithm")
     gae_lambda: float = _f(0.95, "GAE lambda.", lo=0, hi=1, area="algorithm")
@@ -138,22 +138,22 @@ class TrainConfig:
     # --- cVAE and contrastive terms -------------------------------------------------------
     vae_coef: float = _f(1.0, "lambda_1, weight of the cVAE term (0 = no cVAE term).", lo=0, area="algorithm")
     kl_coef: float = _f(0.005, "beta, weight of KL(q(z|window) || N(0, I)) in the cVAE term.", lo=0, area="algorithm")
-    vae_windows: int = _f(16, "Expert windows per joint step for the cVAE term.", lo=1, area="algorithm")
+    vae_windows: int = _f(16, "Expert windows per joint step for the cVAE term.", lo=1, hi=100000, area="algorithm")
     vae_steps: int = _f(16, "(s, a) steps drawn from each window's whole trajectory for the cVAE NLL.",
-                        lo=1, area="algorithm")
+                        lo=1, hi=10000, area="algorithm")
     sia_coef: float = _f(0.5, "lambda_2, weight of the contrastive loss (0 = ablation without it).",
                          lo=0, area="algorithm")
     sia_margin: float = _f(0.5, "Margin c of the contrastive loss.", lo=0, lo_open=True, area="algorithm")
     sia_pairs: int = _f(64, "Window pairs per joint step for the contrastive loss (half same, half different).",
-                        lo=2, area="algorithm")
+                        lo=2, hi=100000, area="algorithm")
     # --- discriminator ------------------------------------------------------------------
     discriminator: str = _f("vail", "Discriminator: 'vail' (information bottleneck) or 'gail' (plain).",
                             choices=("vail", "gail"), area="algorithm")
     disc_lr: float = _f(1e-4, "Adam step size of the discriminator.", lo=0, lo_open=True, hi=1, area="algorithm")
-    disc_epochs: int = _f(1, "Discriminator passes over each policy batch.", lo=1, area="algorithm")
+    disc_epochs: int = _f(1, "Discriminator passes over each policy batch.", lo=1, hi=10000, area="algorithm")
     disc_minibatch: int = _f(128, "Discriminator minibatch (policy samples; as many expert samples).",
-                             lo=1, area="algorithm")
-    vail_dim: int = _f(32, "Size of the VAIL bottleneck u.", lo=1, area="algorithm")
+                             lo=1, hi=10000000, area="algorithm")
+    vail_dim: int = _f(32, "Size of the VAIL bottleneck u.", lo=1, hi=4096, area="algorithm")
     vail_ic: float = _f(0.5, "I_c, the VAIL information constraint.", lo=0, area="algorithm")
     vail_beta_lr: float = _f(1e-5, "alpha_beta, step of the VAIL dual update of beta.", lo=0, area="algorithm")
     vail_beta_init: float = _f(0.0, "Initial VAIL beta.", lo=0, area="algorithm")
@@ -202,10 +202,10 @@ class TrainConfig:
                          "every this many iterations during training, logged and exported; 0 = off.",
                          lo=0, area="evaluation")
     eval_quick: int = _f(32, "Held-out trajectories and samples of the quick evaluation during training.",
-                         lo=1, area="evaluation")
-    eval_trajectories: int = _f(256, "Held-out expert trajectories used by R-MSE/S-MSE.", lo=1, area="evaluation")
+                         lo=1, hi=10000, area="evaluation")
+    eval_trajectories: int = _f(256, "Held-out expert trajectories used by R-MSE/S-MSE.", lo=1, hi=100000, area="evaluation")
     eval_samples: int = _f(256, "Reconstructions (R-MSE) and prior samples (S-MSE) per trajectory.",
-                           lo=1, area="evaluation")
+                           lo=1, hi=100000, area="evaluation")
     eval_deterministic: bool = _f(True, "Evaluate and generate with the policy mean (no action noise).",
                                   area="evaluation")
 
@@ -216,6 +216,9 @@ class TrainConfig:
             raise ConfigError(
                 f"minibatch={self.minibatch} is larger than one batch "
                 f"(actors*envs_per_actor*horizon = {self.actors * self.envs_per_actor * self.horizon})")
+        if self.batch_size > MAX_BATCH_STEPS:
+            raise ConfigError(f"actors*envs_per_actor*horizon = {self.batch_size:,} steps per iteration is more than "
+                              f"{MAX_BATCH_STEPS:,} (memory); lower horizon, actors or envs_per_actor")
         if self.log_std_init < self.log_std_min:
             raise ConfigError(f"log_std_init={self.log_std_init} is below log_std_min={self.log_std_min}")
 
@@ -251,6 +254,8 @@ class TrainConfig:
                 raise ConfigError(f"config file {p} does not exist") from None
             except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
                 raise ConfigError(f"config file {p} is not valid TOML: {exc}") from None
+            except RecursionError:
+                raise ConfigError(f"config file {p} nests tables too deeply") from None
             except OSError as exc:
                 raise ConfigError(f"config file {p} cannot be read: {exc.strerror or exc}") from None
         data.update({k: v for k, v in cli.items() if v is not None})
@@ -302,11 +307,13 @@ def describe_keys() -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-def _flatten(data: Mapping[str, Any], origin: str, prefix: str = "") -> dict[str, Any]:
+def _flatten(data: Mapping[str, Any], origin: str, prefix: str = "", depth: int = 0) -> dict[str, Any]:
+    if depth > 8:
+        raise ConfigError(f"{origin}: tables nested more than 8 deep; keys are flat, tables only group them")
     flat: dict[str, Any] = {}
     for k, v in data.items():
         # tables only group keys; names stay flat, so a name may appear once in the whole file
-        items = _flatten(v, origin, prefix).items() if isinstance(v, Mapping) else [(k, v)]
+        items = _flatten(v, origin, prefix, depth + 1).items() if isinstance(v, Mapping) else [(k, v)]
         for name, value in items:
             if name in flat:
                 raise ConfigError(f"{origin}: key {name!r} given twice")
@@ -355,6 +362,12 @@ def _coerce(f: dataclasses.Field, v: Any, origin: str) -> Any:
 _TYPES = {"bool": (bool,), "int": (int,), "float": (int, float), "str": (str,)}
 
 
+INT_MAX = 2**31 - 1
+MAX_BATCH_STEPS = 4_000_000
+"""Largest rollout batch (actors x envs_per_actor x horizon): about 0.5 GB of arrays on the learner."""
+"""Upper bound of every integer key without a tighter one."""
+
+
 def _check_value(f: dataclasses.Field, v: Any) -> None:
     m = f.metadata
     typ = f.type if isinstance(f.type, str) else f.type.__name__
@@ -365,6 +378,8 @@ def _check_value(f: dataclasses.Field, v: Any) -> None:
     if m.get("choices") is not None and v not in m["choices"]:
         raise ConfigError(f"{f.name}={v!r} is not one of {', '.join(map(repr, m['choices']))}")
     lo, hi = m.get("lo"), m.get("hi")
+    if hi is None and isinstance(v, int) and not isinstance(v, bool):
+        hi = INT_MAX        # every count and seed fits 32 bits (numpy seeds, array sizes)
     if isinstance(v, (int, float)) and not isinstance(v, bool):
         if lo is not None and (v < lo or (m.get("lo_open") and v <= lo)):
             rel = ">" if m.get("lo_open") else ">="

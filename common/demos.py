@@ -367,6 +367,12 @@ def _first_nonfinite(flat: np.ndarray, starts: np.ndarray) -> tuple[int, int] | 
     return traj, row - int(starts[traj])
 
 
+MAX_COORDINATE = 1e9
+"""Largest accepted |coordinate| in a demonstration file."""
+MAX_DEMO_BYTES = 256 * 2**20
+"""Largest accepted total size of a demonstration file's arrays once decompressed."""
+
+
 def load_demos(path, *, min_length: int) -> ExpertSet:
     """Read and validate an ``.npz`` demonstration file (format in the module docstring).
 
@@ -386,6 +392,16 @@ def load_demos(path, *, min_length: int) -> ExpertSet:
         raise fail(None, "file not found")
     if os.path.isdir(name):
         raise fail(None, "is a directory, expected an .npz file")
+    if not zipfile.is_zipfile(name):
+        raise fail(None, "not an .npz file (an .npz is a zip archive of .npy arrays; np.savez writes one)")
+    try:
+        with zipfile.ZipFile(name) as zf:
+            inflated = sum(info.file_size for info in zf.infolist())
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise fail(None, f"not a valid .npz file ({exc})") from None
+    if inflated > MAX_DEMO_BYTES:
+        raise fail(None, f"its arrays inflate to {inflated / 2**20:,.0f} MiB, more than the {MAX_DEMO_BYTES / 2**20:,.0f} "
+                         "MiB a demonstration file may hold")
     try:
         archive = np.load(name, allow_pickle=False)
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as exc:
@@ -504,6 +520,12 @@ def load_demos(path, *, min_length: int) -> ExpertSet:
         bad = _first_nonfinite(pos.astype(np.float64), starts)
         if bad is not None:
             raise fail("positions", f"trajectory {bad[0]}, time step {bad[1]}: non-finite value (NaN or inf)")
+        big = np.abs(pos) > MAX_COORDINATE
+        if big.any():
+            row = int(np.flatnonzero(big.any(axis=1))[0])
+            t_i = int(np.searchsorted(starts, row, side="right") - 1)
+            raise fail("positions", f"trajectory {t_i}, time step {row - int(starts[t_i])}: |value| > "
+                                    f"{MAX_COORDINATE:g} (rescale the data; the networks and scores work in float32)")
         if acts is not None:
             bad = _first_nonfinite(acts.astype(np.float64), starts - np.arange(n_traj))
             if bad is not None:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.config import ConfigError
 from common.demos import ExpertSet
 
 
@@ -75,8 +76,8 @@ def build_expert_arrays(demos: ExpertSet, *, window: int, history: int) -> Exper
         s = demos.states(i, history)
         a = acts[i]
         if len(s) < window:
-            raise ValueError(f"{demos.source}: trajectory {i} has {len(s)} steps, fewer than the "
-                             f"encoder window ({window})")
+            raise ConfigError(f"window={window}: trajectory {i} of {demos.source} has only {len(s)} steps; "
+                              "the encoder window must fit in every trajectory (lower window)")
         states.append(s)
         actions.append(a)
         lengths.append(len(s))

@@ -173,8 +173,8 @@ def test_a_second_sigterm_stops_a_long_iteration_at_once(tmp_path):
     root = Path(__file__).resolve().parents[1]
     out = tmp_path / "long"
     proc = subprocess.Popen([sys.executable, "-m", "learner.tools.cli", "train", "--runtime", "inline", "--out", str(out),
-                             "--iterations", "2", "--set", "demos_per_mode=8", "--set", "actors=2",
-                             "--set", "horizon=400000", "--metrics-port", "-1"],
+                             "--iterations", "2", "--set", "demos_per_mode=8", "--set", "actors=8",
+                             "--set", "horizon=100000", "--metrics-port", "-1"],
                             cwd=root, env=dict(os.environ, PYTHONUNBUFFERED="1"),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:

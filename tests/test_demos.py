@@ -311,8 +311,9 @@ def test_load_missing_and_invalid_files(tmp_path):
         load_demos(tmp_path / "nothere.npz", min_length=2)
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"this is not a zip archive")
-    with pytest.raises(DemoFileError, match="junk.npz.*not a valid"):
+    with pytest.raises(DemoFileError, match="junk.npz.*not an .npz file") as ei:
         load_demos(junk, min_length=2)
+    assert "allow_pickle" not in str(ei.value)
     npy = tmp_path / "array.npz"
     with open(npy, "wb") as fh:
         np.save(fh, GOOD_POS)

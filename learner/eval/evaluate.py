@@ -29,7 +29,7 @@ from common.envs import KinematicSpec, KinematicVecEnv
 from common.gaussian import reparameterize
 from learner.algo.networks import Nets
 from learner.eval import figures, scores
-from learner.data.checkpoint import load_latest
+from learner.data.checkpoint import CheckpointError, load_latest
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.data.task import Task, load_task
 from learner.algo.learner import build_nets
@@ -48,19 +48,39 @@ class LoadedRun:
 
 
 def load_run(run_dir: str | Path, *, cfg_overrides: dict | None = None) -> LoadedRun:
+    """The newest readable checkpoint of a run, with its task and networks. A checkpoint with
+    missing or malformed fields, one from another task than the run's ``config.toml``, or one
+    whose expert set cannot be rebuilt any more is refused with a :class:`CheckpointError`."""
     run_dir = Path(run_dir)
     path, state = load_latest(run_dir)
-    cfg = TrainConfig.from_mapping(state["config"], origin=str(path))
+    try:
+        cfg = TrainConfig.from_mapping(state["config"], origin=str(path))
+        nets_state, iteration = state["learner"]["nets"], int(state["iteration"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: missing or malformed field ({type(exc).__name__}: {exc})") from None
+    saved = run_dir / "config.toml"
+    if saved.is_file():
+        run_cfg = TrainConfig.load(saved)
+        differ = [k for k in ("env", "model", "latent_dim", "window", "hidden", "seed") if
+                  getattr(run_cfg, k) != getattr(cfg, k)]
+        if differ:
+            raise CheckpointError(f"{path} does not belong to this run: it has "
+                                  f"{', '.join(f'{k}={getattr(cfg, k)!r}' for k in differ)}, {saved} has "
+                                  f"{', '.join(f'{k}={getattr(run_cfg, k)!r}' for k in differ)}")
     if cfg_overrides:
         cfg = cfg.replace(**cfg_overrides)
     task = load_task(cfg, run_dir, log=lambda m: None, must_have_manifold=True)
     if state.get("expert_digest") != task.train.digest():
-        raise RuntimeError(f"{path}: the expert set rebuilt from the config differs from the one trained on")
+        raise CheckpointError(f"{path}: the training demonstrations rebuilt from its config ({task.train.source}) "
+                              "are not the ones it was trained on (the file changed?); evaluate with the original")
     expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
     nets = build_nets(cfg, task.spec, expert)
-    nets.load_state_dict(state["learner"]["nets"])
+    try:
+        nets.load_state_dict(nets_state)
+    except (RuntimeError, TypeError, KeyError) as exc:
+        raise CheckpointError(f"{path}: its networks do not fit its config ({str(exc).splitlines()[0]})") from None
     nets.eval()
-    return LoadedRun(run_dir, cfg, task, nets, path, int(state["iteration"]))
+    return LoadedRun(run_dir, cfg, task, nets, path, iteration)
 
 
 @torch.no_grad()

@@ -4,6 +4,7 @@ checkpoints, the metrics log and the progress line."""
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +25,19 @@ from learner.eval.evaluate import LoadedRun, evaluate_run
 
 class RunDirError(RuntimeError):
     pass
+
+
+def _check_run_dir(run_dir: Path) -> None:
+    """Refuse a run directory that cannot be one, before anything is read or written."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunDirError(f"{run_dir} is a file, not a run directory")
+    parent = run_dir
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise RunDirError(f"{run_dir}: cannot be made, {parent} is a file")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RunDirError(f"{run_dir}: {parent} is not writable")
 
 
 class NonFiniteWeightsError(RunDirError):
@@ -72,6 +86,7 @@ class TrainingSession:
     def open(cls, cfg: TrainConfig, run_dir: str | Path, *, resume: bool, runtime: str,
              log: Callable[[str], None] = print) -> "TrainingSession":
         run_dir = Path(run_dir)
+        _check_run_dir(run_dir)
         torch.set_num_threads(cfg.torch_threads)
         have_ckpt = bool(list_checkpoints(run_dir))
         if not resume and (have_ckpt or (run_dir / "config.toml").exists()):

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import re
 import json
+import math
+import re
 import sys
 from pathlib import Path
 
+from common.atomic import atomic_write_text
 from common.config import ConfigError, TrainConfig, describe_keys
 from common.models import MODEL_NAMES, model_spec
 
@@ -18,24 +20,42 @@ class UserError(Exception):
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from common.demos import DemoFileError
+    from common.motion_data import MotionDataError
     from learner.data.checkpoint import CheckpointError
+    from learner.data.manifold import ManifoldError
     from learner.runtime.ray_service import RayRuntimeError
     from learner.runtime.session import RunDirError
     from learner.runtime.stream import StreamError
     return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, RayRuntimeError, StreamError,
-            FileNotFoundError)
+            MotionDataError, ManifoldError, FileNotFoundError)
+
+
+MAX_CODE = 1e6
+MAX_LENGTH = 1_000_000
 
 
 def _parse_z(text: str) -> list[list[float]]:
     rows = []
     for part in text.split(";"):
+        fields = part.split(",")
+        if any(not v.strip() for v in fields):
+            raise UserError(f"--z {text!r}: an empty value; expected comma-separated numbers, e.g. 0.3,-1.2 "
+                            "(several codes: ';')")
         try:
-            rows.append([float(v) for v in part.split(",") if v.strip()])
+            row = [float(v) for v in fields]
         except ValueError:
             raise UserError(f"--z {text!r}: expected comma-separated numbers, e.g. 0.3,-1.2 (several codes: ';')") from None
-    if not rows or any(len(r) != len(rows[0]) or not r for r in rows):
+        if not all(math.isfinite(v) and abs(v) <= MAX_CODE for v in row):
+            raise UserError(f"--z {text!r}: every value must be a finite number within +-{MAX_CODE:g}")
+        rows.append(row)
+    if any(len(r) != len(rows[0]) for r in rows):
         raise UserError(f"--z {text!r}: every code needs the same number of values")
     return rows
+
+
+def _positive(flag: str, value: int | None) -> None:
+    if value is not None and value < 1:
+        raise UserError(f"{flag} {value}: must be >= 1")
 
 
 def cmd_train(args) -> int:
@@ -78,14 +98,21 @@ def _open_run(args):
 
 
 def cmd_eval(args) -> int:
+    import os
     from learner.eval.evaluate import evaluate_run
+    _positive("--trajectories", args.trajectories)
+    _positive("--samples", args.samples)
     run_dir, run = _open_run(args)
     log = (lambda m: print(m, file=sys.stderr))
+    writable = os.access(run_dir, os.W_OK)
+    if not writable and not args.no_figures:
+        log(f"warning: {run_dir} is not writable: no figures, no eval.json (the JSON is printed)")
     result = evaluate_run(run, trajectories=args.trajectories, samples=args.samples, seed=args.seed,
-                          figures_dir=None if args.no_figures else run_dir, log=log)
+                          figures_dir=run_dir if writable and not args.no_figures else None, log=log)
     text = json.dumps(result, indent=2)
-    (run_dir / "eval.json").write_text(text + "\n")
     print(text)
+    if writable:
+        atomic_write_text(run_dir / "eval.json", text + "\n")
     return 0
 
 
@@ -101,8 +128,8 @@ def cmd_generate(args) -> int:
         if len(z1) != 1 or len(z2) != 1:
             raise UserError("--interpolate takes two single codes, e.g. --interpolate -1,0 1,0")
         n = 5 if args.steps is None else args.steps
-        if n < 2:
-            raise UserError(f"--steps {n}: an interpolation needs at least 2 codes")
+        if not 2 <= n <= 10_000:
+            raise UserError(f"--steps {n}: an interpolation takes between 2 and 10,000 codes")
         alpha = np.linspace(0.0, 1.0, n)[:, None]
         z = (1.0 - alpha) * z1 + alpha * z2
     else:
@@ -113,8 +140,8 @@ def cmd_generate(args) -> int:
             length = args.steps if length is None else length
     if z.shape[1] != run.cfg.latent_dim:
         raise UserError(f"a code has {z.shape[1]} values; this run's latent dimension is {run.cfg.latent_dim}")
-    if length is not None and length < 1:
-        raise UserError(f"--length {length}: must be >= 1")
+    if length is not None and not 1 <= length <= MAX_LENGTH:
+        raise UserError(f"--length {length}: must be between 1 and {MAX_LENGTH:,}")
     out = Path(args.out) if args.out else run_dir / "generated"
     existing = [p for p in (out.with_suffix(".npz"), out.with_suffix(".png")) if p.exists()]
     if existing and not args.force:

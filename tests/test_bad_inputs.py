@@ -1,0 +1,129 @@
+"""Every user error is one line on stderr and exit code 2, and leaves the run directory and the
+demonstration files exactly as they were (table-driven over the bad inputs users have hit)."""
+
+from __future__ import annotations
+
+import shutil
+import zipfile
+
+import numpy as np
+import pytest
+import torch
+
+from learner.tools.cli import main
+
+TINY = ["--runtime", "inline", "--metrics-port", "-1", "--set", "demos_per_mode=4", "--set", "actors=2",
+        "--set", "horizon=8", "--set", "minibatch=8", "--set", "disc_minibatch=8", "--set", "eval_trajectories=3",
+        "--set", "eval_samples=2"]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A trained circle run, a traffic run, a run on a user's demo file, and the files the cases use."""
+    root = tmp_path_factory.mktemp("bad")
+    for env, name in (("circle", "circle"), ("traffic", "traffic")):
+        assert main(["train", "--env", env, "--out", str(root / name), "--iterations", "2", *TINY]) == 0
+    assert main(["demos", "--env", "circle", "--per-mode", "4", "--out", str(root / "mine.npz")]) == 0
+    assert main(["train", "--env", str(root / "mine.npz"), "--out", str(root / "mine-run"), "--iterations", "1",
+                 *TINY]) == 0
+    # files for the cases
+    pos = np.zeros((20, 2))
+    pos[7] = [1e308, -1e308]
+    np.savez(root / "huge.npz", positions=pos, lengths=np.array([10, 10]))
+    (root / "notzip.npz").write_bytes(b"\x93NUMPY this is a .npy header, not a zip")
+    with zipfile.ZipFile(root / "bomb.npz", "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        with zf.open("positions.npy", "w") as fh:
+            np.lib.format.write_array_header_1_0(fh, {"descr": "<f8", "fortran_order": False, "shape": (40_000_000, 1)})
+            chunk = np.zeros(1_000_000).tobytes()
+            for _ in range(40):
+                fh.write(chunk)
+    assert (root / "bomb.npz").stat().st_size < 2_000_000
+    (root / "broken.bvh").write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition\n")
+    np.savez(root / "broken_amass.npz", trans=np.zeros((5, 3)))
+    deep = "[" + ".".join(f"t{i}" for i in range(3000)) + "]\nclip = 0.1\n"
+    (root / "deep.toml").write_text(deep)
+    (root / "a_file").write_text("not a directory")
+    # a checkpoint with its learner state missing, under a higher iteration than the real ones
+    broken_run = root / "broken-run"
+    shutil.copytree(root / "circle", broken_run)
+    good = torch.load(sorted((broken_run / "checkpoints").glob("ckpt_*.pt"))[-1], weights_only=True)
+    torch.save({k: v for k, v in good.items() if k != "learner"}, broken_run / "checkpoints" / "ckpt_00000009.pt")
+    # a circle run whose newest checkpoint came from the traffic run
+    mixed = root / "mixed-run"
+    shutil.copytree(root / "circle", mixed)
+    shutil.copy(sorted((root / "traffic" / "checkpoints").glob("ckpt_*.pt"))[-1],
+                mixed / "checkpoints" / "ckpt_00000009.pt")
+    # the user's demo file changed after training
+    changed = root / "changed-run"
+    shutil.copytree(root / "mine-run", changed)
+    return root
+
+
+def _cases(r):
+    c = str(r / "circle")
+    return {
+        "seed 1e20": ["train", "--out", str(r / "new1"), *TINY, "--set", "seed=1e20"],
+        "seed 2**40": ["train", "--out", str(r / "new1"), *TINY, "--set", f"seed={2**40}"],
+        "window 1000": ["train", "--out", str(r / "new2"), *TINY, "--set", "window=1000"],
+        "window longer than the demos": ["train", "--out", str(r / "new2"), *TINY, "--set", "window=600"],
+        "horizon 1e8": ["train", "--out", str(r / "new3"), *TINY, "--set", "horizon=100000000"],
+        "batch beyond memory": ["train", "--out", str(r / "new3"), *TINY, "--set", "horizon=100000",
+                                "--set", "actors=1000"],
+        "TOML nested 3000 deep": ["train", "--out", str(r / "new4"), "--config", str(r / "deep.toml"), *TINY],
+        "positions +-1e308": ["train", "--env", str(r / "huge.npz"), "--out", str(r / "new5"), *TINY],
+        "non-zip .npz": ["train", "--env", str(r / "notzip.npz"), "--out", str(r / "new6"), *TINY],
+        "decompression bomb": ["train", "--env", str(r / "bomb.npz"), "--out", str(r / "new7"), *TINY],
+        "broken BVH": ["train", "--env", "motion", "--out", str(r / "new8"), *TINY,
+                       "--set", f"motion_source={r / 'broken.bvh'}"],
+        "broken AMASS": ["train", "--env", "motion", "--out", str(r / "new9"), *TINY,
+                         "--set", f"motion_source={r / 'broken_amass.npz'}"],
+        "--out is a file": ["train", "--out", str(r / "a_file"), *TINY],
+        "--out under a file": ["train", "--out", str(r / "a_file" / "run"), *TINY],
+        "--out holds a run": ["train", "--out", c, *TINY],
+        "--resume with --env": ["train", "--resume", c, "--env", "traffic"],
+        "--z nan": ["generate", c, "--z", "nan,0"],
+        "--z inf": ["generate", c, "--z", "inf,0"],
+        "--z 1e999": ["generate", c, "--z", "1e999,0"],
+        "--z 1,,2": ["generate", c, "--z", "1,,2"],
+        "--z wrong size": ["generate", c, "--z", "1,2,3"],
+        "--length 1e11": ["generate", c, "--z", "0,0", "--length", "100000000000"],
+        "--steps 1": ["generate", c, "--interpolate", "0,0", "1,1", "--steps", "1"],
+        "generate over a demo file": ["generate", c, "--z", "0,0", "--out", str(r / "mine")],
+        "eval --trajectories -3": ["eval", c, "--trajectories", "-3"],
+        "eval --samples 0": ["eval", c, "--samples", "0"],
+        "eval: checkpoint missing fields": ["eval", str(r / "broken-run")],
+        "eval: newest checkpoint from another task": ["eval", str(r / "mixed-run")],
+        "eval: demo file changed": ["eval", str(r / "changed-run")],
+        "eval: not a run": ["eval", str(r / "nowhere")],
+    }
+
+
+CASE_NAMES = list(_cases(__import__("pathlib").Path("/x")))
+
+
+def _snapshot(root):
+    return {p.relative_to(root): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("case", CASE_NAMES)
+def test_bad_input_is_one_line_exit_2_and_changes_nothing(world, case, capsys):
+    argv = _cases(world)[case]
+    if case == "eval: demo file changed":
+        mine = world / "mine.npz"
+        original = mine.read_bytes()
+        data = dict(np.load(mine))
+        data["positions"] = data["positions"] + 0.01
+        np.savez(mine, **data)
+    try:
+        before = _snapshot(world)
+        capsys.readouterr()
+        rc = main(argv)
+        out, err = capsys.readouterr()
+        lines = [line for line in err.splitlines() if line.strip() and not line.startswith(("evaluating ", "warning"))]
+        assert rc == 2, (case, err[-2000:])
+        assert len(lines) == 1 and lines[0].startswith(f"mmgail {argv[0]}: error: "), (case, err[-2000:])
+        assert "Traceback" not in err
+        assert _snapshot(world) == before, case
+    finally:
+        if case == "eval: demo file changed":
+            mine.write_bytes(original)
