@@ -105,11 +105,14 @@ def _bad_messages(oversize_bytes, spec_obs=10):
     unknown = Rollout(**{**good.__dict__, "actor": 99})
     shapes = Rollout(**{**good.__dict__, "obs": np.zeros((32, 1, 7), np.float32),
                         "last_obs": np.zeros((1, 7), np.float32)})
-    absurd_obs = np.zeros((32, 1, spec_obs), np.float32)
-    absurd_obs[5, 0, 3] = 3e38          # finite, passes every schema check, would turn an update to NaN
-    absurd = Rollout(**{**good.__dict__, "obs": absurd_obs})
+    def absurd(field, value, where):
+        a = getattr(good, field).copy()
+        a[where] = value                 # finite, passes every schema check, would turn an update to NaN
+        return encode_rollout(Rollout(**{**good.__dict__, field: a}))
     return {
-        "implausible": encode_rollout(absurd),
+        "implausible": [absurd("obs", 3e38, (5, 0, 3)), absurd("obs", 1e20, (0, 0, 0)),
+                        absurd("actions", 3e38, (2, 0, 1)), absurd("logp", -3e38, (7, 0)),
+                        absurd("eps", 3e38, (1, 0, 0)), absurd("last_obs", 3e38, (0, 2))],
         "garbage": b"\x00\xffnot msgpack at all" * 3,
         "schema_version": msgpack.packb(wrong_schema),
         "shape": encode_rollout(shapes),
@@ -133,7 +136,8 @@ def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
     def ready(info):
         push.connect(info["endpoint"])
         for payload in bad.values():
-            push.send(payload)
+            for one in (payload if isinstance(payload, list) else [payload]):
+                push.send(one)
 
     try:
         m = train_ray(cfg, tmp_path / "r", log=lambda s: None, on_ready=ready)
@@ -141,8 +145,9 @@ def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
         push.close(0)
         ctx.term()
     assert m["iteration"] == 3
-    for reason in bad:
-        assert m.get(f"stream/rejected/{reason}", 0) >= 1, (reason, {k: v for k, v in m.items() if "rejected" in k})
+    for reason, payload in bad.items():
+        want = len(payload) if isinstance(payload, list) else 1
+        assert m.get(f"stream/rejected/{reason}", 0) >= want, (reason, {k: v for k, v in m.items() if "rejected" in k})
     from learner.data.checkpoint import load_latest
     nets = load_latest(tmp_path / "r")[1]["learner"]["nets"]
     assert all(torch.isfinite(t).all() for t in nets.values() if t.is_floating_point())
