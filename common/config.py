@@ -160,9 +160,10 @@ class TrainConfig:
     # --- runtime ------------------------------------------------------------------------
     runtime: str = _f("ray", "Runtime: 'ray' (distributed actor-learner; local mode when no cluster address) or 'inline' (one process, for debugging).",
                       choices=("inline", "ray"), area="runtime")
-    mode: str = _f("sync", "Ray runtime: 'sync' (exact on-policy PPO, reproducible), 'pipelined' (actors roll out "
+    mode: str = _f("pipelined", "Ray runtime: 'pipelined' (default; actors roll out "
                    "with version v while the learner builds v+1 from the rollouts of v-1: overlapped and still "
-                   "reproducible) or 'async' (overlap with a bounded, variable lag; not reproducible).",
+                   "reproducible), 'sync' (exact on-policy PPO, reproducible; one core idles in turn) or 'async' "
+                   "(overlap with a bounded, variable lag; not reproducible).",
                    choices=("sync", "pipelined", "async"), area="runtime")
     max_policy_lag: int = _f(2, "async: rollouts more than this many versions behind are dropped (and counted).",
                              lo=0, area="runtime")

@@ -51,7 +51,8 @@ def test_short_run_with_8_actors(ray_cluster, tmp_path):
     from learner.runtime.ray_service import train_ray
     m = train_ray(tiny(), tmp_path / "r", log=lambda s: None)
     assert m["iteration"] == 4 and m["env_steps"] == 4 * 8 * 32
-    assert m["policy/lag"] == 0.0
+    assert m["policy/lag"] == 1.0            # the default mode, pipelined: one version behind
+    assert [x["policy/lag"] for x in _lines(tmp_path / "r")] == [0.0, 1.0, 1.0, 1.0]
     assert [x["iteration"] for x in _lines(tmp_path / "r")] == [1, 2, 3, 4]
     assert sorted(p.name for p in (tmp_path / "r" / "checkpoints").iterdir()) == ["ckpt_00000002.pt", "ckpt_00000004.pt"]
 
