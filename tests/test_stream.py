@@ -15,10 +15,14 @@ from learner.runtime.stream import STREAM_REJECT_REASONS, TrajectoryStream, coll
 from tests.test_wire import SPEC, make_rollout
 
 
-def _push(endpoint: str, *messages: bytes) -> None:
+def _push(endpoint: str, *messages: bytes, keys: dict | None = None) -> None:
+    """Send ``messages`` from a fresh PUSH socket (a CURVE client with ``keys``) and close it."""
     ctx = zmq.Context()
     s = ctx.socket(zmq.PUSH)
-    s.setsockopt(zmq.LINGER, 2000)
+    if keys is not None:
+        s.curve_secretkey, s.curve_publickey, s.curve_serverkey = (keys["client_secret"], keys["client_public"],
+                                                                   keys["server_public"])
+    s.setsockopt(zmq.LINGER, 2000 if keys is None else 500)
     s.connect(endpoint)
     for m in messages:
         s.send(m)
@@ -55,33 +59,20 @@ def test_a_failed_bind_leaves_nothing_open():
     assert st._sock is None and st._ctx is None
 
 
-def _curve_push(endpoint: str, keys: dict, *messages: bytes) -> None:
-    ctx = zmq.Context()
-    s = ctx.socket(zmq.PUSH)
-    s.curve_secretkey, s.curve_publickey, s.curve_serverkey = (keys["client_secret"], keys["client_public"],
-                                                               keys["server_public"])
-    s.setsockopt(zmq.LINGER, 500)
-    s.connect(endpoint)
-    for m in messages:
-        s.send(m)
-    s.close()
-    ctx.term()
-
-
 def test_curve_admits_only_the_run_keys_and_each_key_speaks_for_its_own_actor():
     if not zmq.has("curve"):
         pytest.skip("libzmq without CURVE")
     with TrajectoryStream(wire=SPEC, bind_address="127.0.0.1", curve=True, hwm=16) as st:
         k0, k1 = st.client_keys(0), st.client_keys(1)
         assert k0["client_public"] != k1["client_public"] and k0["server_public"] == k1["server_public"]
-        _curve_push(st.endpoint, k0, encode_rollout(make_rollout(actor=0)))
-        _curve_push(st.endpoint, k1, encode_rollout(make_rollout(actor=0)))     # actor 1's key, actor 0's name
+        _push(st.endpoint, encode_rollout(make_rollout(actor=0)), keys=k0)
+        _push(st.endpoint, encode_rollout(make_rollout(actor=0)), keys=k1)     # actor 1's key, actor 0's name
         got = _receive_all(st, 2)
         assert [r.actor for r in got] == [0] and st.rejects.counts()["sender"] == 1
         # a client with a key pair of its own is refused at the handshake: nothing arrives
         public, secret = zmq.curve_keypair()
-        _curve_push(st.endpoint, {"client_secret": secret, "client_public": public,
-                                  "server_public": k0["server_public"]}, encode_rollout(make_rollout(actor=2)))
+        _push(st.endpoint, encode_rollout(make_rollout(actor=2)),
+              keys={"client_secret": secret, "client_public": public, "server_public": k0["server_public"]})
         late, t0 = [], time.monotonic()
         while time.monotonic() - t0 < 1.5:          # it would arrive within milliseconds if admitted
             late += st.receive(50, current_version=6)
