@@ -84,18 +84,16 @@ def _finite(*xs: torch.Tensor) -> bool:
 
 
 def _clip_step(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], loss: torch.Tensor,
-               max_norm: float, *, guard: bool = False):
-    """backward, clip, step; returns the gradient norm as a float. With ``guard``, a non-finite
-    loss or gradient skips the step and returns False (True after a step)."""
+               max_norm: float) -> float | None:
+    """backward, clip, step; returns the gradient norm, or None when the loss or the gradient is
+    not finite: then the step is skipped (every optimizer step of the learner goes through here
+    or through the same check in the joint step)."""
     opt.zero_grad(set_to_none=True)
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
-    if guard:
-        if not _finite(loss, norm):
-            opt.zero_grad(set_to_none=True)
-            return False
-        opt.step()
-        return True
+    if not _finite(loss, norm):
+        opt.zero_grad(set_to_none=True)
+        return None
     opt.step()
     return float(norm)
 
@@ -290,7 +288,8 @@ class Learner:
     def representation_step(self) -> dict[str, float]:
         """One optimizer step on :meth:`representation_loss` alone."""
         loss, stats = self.representation_loss()
-        _clip_step(self.opt_pe, self.pe_params, loss, _max_norm(self.cfg))
+        if _clip_step(self.opt_pe, self.pe_params, loss, _max_norm(self.cfg)) is None:
+            self.skipped_steps += 1
         return stats
 
     # -- the update ------------------------------------------------------------------------
@@ -363,7 +362,7 @@ class Learner:
             d_loss, kl_mean, st = self._disc_loss(
                 {"obs": es[e], "actions": ea[e], "z": ez[e], "noise": noise[0, e]},
                 {"obs": b.obs[mb], "actions": b.eff_actions[mb], "z": dz[mb], "noise": noise[1, e]}, obj.beta)
-            if not _clip_step(self.opt_d, list(nets.disc.parameters()), d_loss, _max_norm(cfg), guard=True):
+            if _clip_step(self.opt_d, list(nets.disc.parameters()), d_loss, _max_norm(cfg)) is None:
                 self.skipped_steps += 1
                 continue
             obj.after_step(kl_mean)
@@ -410,9 +409,12 @@ class Learner:
         t0 = time.perf_counter()
         loss, nll, stats = self.bc_objective(self)
         gnorm = _clip_step(self.opt_bc, self.bc_params, loss, _max_norm(self.cfg))
+        if gnorm is None:
+            self.skipped_steps += 1
         self.version += 1
         stats.update({"loss/bc_nll": float(nll.detach()), "loss/total": float(loss.detach()),
-                      "ppo/grad_norm": gnorm, "policy/log_std": float(self.nets.policy.clamped_log_std().mean()
+                      "ppo/grad_norm": float("nan") if gnorm is None else gnorm,
+                      "learner/skipped_steps": float(gnorm is None), "policy/log_std": float(self.nets.policy.clamped_log_std().mean()
                                                                        .detach()),
                       "policy/version": float(self.version), "time/update_s": time.perf_counter() - t0})
         return stats
