@@ -14,15 +14,18 @@ import numpy as np
 from common.envs import KinematicSpec, KinematicVecEnv
 from common.gaussian import reparameterize
 from common.numpy_policy import NumpyActorModel
-from common.trajectory import Rollout
+from common.trajectory import PRIOR_WINDOW, Rollout
 from common.expert_arrays import ExpertArrays
 
 
 class RolloutWorker:
     def __init__(self, *, spec: KinematicSpec, expert: ExpertArrays, num_envs: int, latent_dim: int,
-                 actor_index: int, seed: int) -> None:
+                 actor_index: int, seed: int, prior_episodes: float = 0.0) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs} must be >= 1")
+        if not 0.0 <= prior_episodes <= 1.0:
+            raise ValueError(f"prior_episodes={prior_episodes} must lie in [0, 1]")
+        self.prior_episodes = float(prior_episodes)
         self.spec, self.expert = spec, expert
         self.num_envs, self.latent_dim, self.actor_index = num_envs, latent_dim, actor_index
         self.seed = seed
@@ -52,9 +55,16 @@ class RolloutWorker:
             return
         win = self.rng.integers(0, self.expert.num_windows, size=k)
         eps = self.rng.standard_normal((k, self.latent_dim)).astype(np.float32)
-        mu, logvar = self.model.encode(self.expert.window_features(win))
+        if self.prior_episodes > 0:     # no draw otherwise: the paper's model keeps its random stream
+            win = np.where(self.rng.random(k) < self.prior_episodes, PRIOR_WINDOW, win)
         self._win[mask], self._eps[mask] = win, eps
-        self._z[mask] = reparameterize(mu, logvar, eps)
+        self._z[mask] = self._codes(win, eps)
+
+    def _codes(self, win: np.ndarray, eps: np.ndarray) -> np.ndarray:
+        """z of each episode: mu + sigma * eps through the encoder, or eps for prior-coded ones."""
+        mu, logvar = self.model.encode(self.expert.window_features(np.maximum(win, 0)))
+        z = reparameterize(mu, logvar, eps)
+        return np.where((win == PRIOR_WINDOW)[:, None], eps, z).astype(np.float32)
 
     def rollout(self, horizon: int) -> Rollout:
         if self.model is None:
@@ -65,8 +75,7 @@ class RolloutWorker:
             self._new_latents(np.ones(B, dtype=bool))
         else:
             # weights changed since the episode's z was drawn: keep (window, eps), recompute z
-            mu, logvar = self.model.encode(self.expert.window_features(self._win))
-            self._z = reparameterize(mu, logvar, self._eps).astype(np.float32)
+            self._z = self._codes(self._win, self._eps)
         od, ad = self.spec.obs_dim, self.spec.act_dim
         obs = np.empty((horizon, B, od), np.float32)
         acts = np.empty((horizon, B, ad), np.float32)

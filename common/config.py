@@ -146,6 +146,17 @@ class TrainConfig:
     sia_margin: float = _f(0.5, "Margin c of the contrastive loss.", lo=0, lo_open=True, area="algorithm")
     sia_pairs: int = _f(64, "Window pairs per joint step for the contrastive loss (half same, half different).",
                         lo=2, hi=100000, area="algorithm")
+    prior_episodes: float = _f(0.0, "Share of rollout episodes whose code is drawn from the prior N(0, I) instead "
+                               "of the encoder of an expert window, so the policy also learns (judged by the "
+                               "discriminator) where prior samples land; 0 = the paper's model.",
+                               lo=0, hi=1, area="algorithm")
+    mmd_coef: float = _f(0.0, "Weight of MMD^2 between the codes of expert windows (all together: the aggregate "
+                         "posterior) and N(0, I), so that prior samples land where the policy learned "
+                         "(0 = off, the paper's model).", lo=0, area="algorithm")
+    mmd_codes: str = _f("means", "What the MMD term compares with N(0, I): the encoder 'means' of the windows, or "
+                        "codes 'sampled' from q(z | window).", choices=("means", "sampled"), area="algorithm")
+    mmd_windows: int = _f(128, "Expert windows (and as many prior samples) per joint step for the MMD term.",
+                          lo=2, hi=100000, area="algorithm")
     # --- discriminator ------------------------------------------------------------------
     discriminator: str = _f("vail", "Discriminator: 'vail' (information bottleneck) or 'gail' (plain).",
                             choices=("vail", "gail"), area="algorithm")
@@ -207,6 +218,9 @@ class TrainConfig:
     eval_trajectories: int = _f(256, "Held-out expert trajectories used by R-MSE/S-MSE.", lo=1, hi=100000, area="evaluation")
     eval_samples: int = _f(256, "Reconstructions (R-MSE) and prior samples (S-MSE) per trajectory.",
                            lo=1, hi=100000, area="evaluation")
+    eval_precision_mse: float = _f(1e-3, "Precision threshold: a prior sample counts as precise when its rollout "
+                                   "is within this MSE (normalized coordinates) of some held-out demonstration.",
+                                   lo=0, lo_open=True, hi=1, area="evaluation")
     eval_deterministic: bool = _f(True, "Evaluate and generate with the policy mean (no action noise).",
                                   area="evaluation")
 

@@ -7,13 +7,18 @@ from dataclasses import dataclass
 import numpy as np
 
 
+PRIOR_WINDOW = -1
+"""``window_idx`` of an episode whose code was drawn from the prior (``prior_episodes``): z = eps."""
+
+
 @dataclass(frozen=True)
 class Rollout:
     """``horizon`` steps of ``num_envs`` environments from one actor at one policy version.
 
     ``dones[t, b]`` is true when env b's episode ended with step t; row t+1 then belongs to a new
     episode with a new z. Each step carries the (window index, epsilon) its episode's z came from,
-    z = mu(window) + sigma(window) * epsilon, so the learner can recompute z with gradients.
+    z = mu(window) + sigma(window) * epsilon, so the learner can recompute z with gradients; an
+    episode with window ``PRIOR_WINDOW`` had z = epsilon ~ N(0, I).
     """
 
     actor: int

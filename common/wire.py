@@ -64,7 +64,8 @@ the first one:
    task's region, absurd actions, log-probabilities or epsilons; bounds in :class:`WireSpec`).
 9. ``unknown_actor``: ``actor`` outside ``[0, num_actors)``.
 10. ``bad_version``: ``version < 0`` or ``version > current_version``.
-11. ``bad_window``: a ``window_idx`` outside ``[0, num_windows)`` or an episode length below 1.
+11. ``bad_window``: a ``window_idx`` outside ``[0, num_windows)`` (``-1``, a prior-coded
+    episode, is valid when ``WireSpec.prior_codes``) or an episode length below 1.
 """
 
 from __future__ import annotations
@@ -157,10 +158,17 @@ class WireSpec:
     """Largest accepted behaviour log-probability."""
     eps_abs_max: float = math.inf
     """Largest accepted |value| of the standard-normal ``eps``."""
+    prior_codes: bool = False
+    """Whether ``window_idx`` may be ``PRIOR_WINDOW`` (-1): episodes coded from the prior
+    (``prior_episodes`` > 0)."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
+            if f.type in ("bool", bool):
+                if not isinstance(v, bool):
+                    raise TypeError(f"WireSpec.{f.name} must be a bool, got {v!r}")
+                continue
             if f.type in ("float", float):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or math.isnan(v):
                     raise TypeError(f"WireSpec.{f.name} must be a number, got {v!r}")
@@ -400,9 +408,10 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
 
     # 11. bad_window
     w = out["window_idx"]
-    if w.size and (int(w.min()) < 0 or int(w.max()) >= spec.num_windows):
+    w_low = -1 if spec.prior_codes else 0
+    if w.size and (int(w.min()) < w_low or int(w.max()) >= spec.num_windows):
         raise WireError("bad_window", f"window_idx spans [{int(w.min())}, {int(w.max())}], "
-                                      f"valid is [0, {spec.num_windows})")
+                                      f"valid is [{w_low}, {spec.num_windows})")
     lens = out["episode_lengths"]
     if lens.size and int(lens.min()) < 1:
         raise WireError("bad_window", f"episode_lengths contains {int(lens.min())}, must be >= 1")

@@ -4,6 +4,9 @@ import json
 import numpy as np
 import pytest
 
+import torch
+
+from learner.eval.evaluate import draw_codes, load_run
 from learner.tools.cli import main
 
 TINY = ["--runtime", "inline", "--set", "demos_per_mode=8", "--set", "actors=2", "--set", "horizon=16", "--set", "minibatch=16",
@@ -43,6 +46,32 @@ def test_train_eval_generate(tmp_path, capsys):
     data = np.load(info["npz"])
     assert data["positions"].shape == (2, 13, 2)
     assert (out / "generated.png").is_file()
+    assert info["start"] == pytest.approx(list(data["positions"][0, 0]))
+
+    # no codes given: 8 from the prior; --from-demos: from the demonstrations' codes; --start-demo
+    assert main(["generate", str(out), "--steps", "5", "--out", str(tmp_path / "prior")]) == 0
+    prior = json.loads(capsys.readouterr().out)
+    assert np.asarray(prior["z"]).shape == (8, 2)
+    assert main(["generate", str(out), "--from-demos", "--samples", "300", "--steps", "5", "--start-demo", "7",
+                 "--out", str(tmp_path / "demos")]) == 0
+    demos = json.loads(capsys.readouterr().out)
+    run = load_run(out)
+    assert np.asarray(demos["z"]).shape == (300, 2)
+    # --from-demos draws z ~ q(z | a training window): with the encoder's output fixed at mean
+    # (5, -3) and sigma e^-2, the codes are there, and the prior's are not
+    last = run.nets.encoder.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([5.0, -3.0, -4.0, -4.0]))
+    z = draw_codes(run, 400, from_demos=True, rng=np.random.default_rng(0))
+    assert np.abs(z.mean(0) - [5, -3]).max() < 0.05 and np.abs(z.std(0) - np.exp(-2)).max() < 0.03
+    zp = draw_codes(run, 400, from_demos=False, rng=np.random.default_rng(0))
+    assert np.abs(zp.mean(0)).max() < 0.2 and np.abs(zp.std(0) - 1).max() < 0.15
+    assert demos["start"] == pytest.approx(list(run.task.train.positions[7][0]))
+    pos = np.load(demos["npz"])["positions"]
+    assert np.allclose(pos[:, 0], run.task.train.positions[7][0])
+    assert main(["generate", str(out), "--samples", "2", "--start", "0.1,0.2", "--out", str(tmp_path / "at")]) == 0
+    assert np.allclose(np.load(json.loads(capsys.readouterr().out)["npz"])["positions"][:, 0], [0.1, 0.2])
 
 
 def test_resume_continues_iteration_count(tmp_path, capsys):

@@ -85,12 +85,14 @@ def test_gauges_without_a_measurement_have_no_sample():
     text = generate_latest(tel.registry).decode()
     samples = {line.split(" ")[0] for line in text.splitlines() if line and not line.startswith("#")}
     for name in ("mmgail_eval_r_mse", "mmgail_eval_s_mse", "mmgail_last_checkpoint_timestamp_seconds",
-                 "mmgail_policy_lag_versions"):
+                 "mmgail_policy_lag_versions", "mmgail_eval_precision_ratio", "mmgail_eval_posterior_mmd2"):
         assert name not in samples, name          # "not measured yet" is not a 0
         assert f"# TYPE {name} gauge" in text      # but the metric is declared
-    tel.record_update({"eval/r_mse": None, "eval/s_mse": 0.002, "policy/lag": 1.0})
+    tel.record_update({"eval/r_mse": None, "eval/s_mse": 0.002, "policy/lag": 1.0, "eval/precision": 0.25,
+                       "loss/mmd": 0.125})
     text = generate_latest(tel.registry).decode()
     assert "mmgail_eval_s_mse 0.002" in text and "mmgail_policy_lag_versions 1.0" in text
+    assert "mmgail_eval_precision_ratio 0.25" in text and 'mmgail_loss{term="mmd"} 0.125' in text
     assert not any(line.startswith("mmgail_eval_r_mse ") for line in text.splitlines())
 
 

@@ -52,3 +52,33 @@ def test_update_moves_discriminator_towards_expert_vs_policy():
     assert learner.version == 16
     for k in ("loss/ppo", "loss/value", "loss/cvae_nll", "loss/contrastive", "disc/acc_expert", "reward/mean"):
         assert np.isfinite(last[k]), k
+
+
+def _posterior_mmd(learner, arrays, rng):
+    from common.gaussian import mmd2
+    idx = rng.integers(0, arrays.num_windows, size=400)
+    with torch.no_grad():
+        mu, _ = learner.nets.encoder(torch.from_numpy(arrays.window_features(idx)))
+    return float(mmd2(mu.numpy().astype(np.float64), rng.standard_normal((400, mu.shape[1]))))
+
+
+def test_mmd_term_moves_the_aggregate_posterior_toward_the_prior():
+    """Representation steps with the MMD term bring the encoder means, all together, close to
+    N(0, I); the same steps without it leave them far (tight clusters in a corner)."""
+    es = generate_experts("circle", per_mode=48, seed=3)
+    arrays = build_expert_arrays(es, window=4, history=5)
+    out = {}
+    for coef in (0.0, 1.0):
+        cfg = TrainConfig(demos_per_mode=48, lr=1e-3, seed=0, mmd_coef=coef)
+        learner = Learner(cfg, circle_spec(), arrays)
+        rng = np.random.default_rng(0)
+        before = _posterior_mmd(learner, arrays, rng)
+        for _ in range(300):
+            st = learner.representation_step()
+        out[coef] = (before, _posterior_mmd(learner, arrays, rng), _silhouette(learner, arrays, es.modes, rng))
+        assert ("loss/mmd" in st) == (coef > 0)
+    (b0, a0, _), (b1, a1, sil1) = out[0.0], out[1.0]
+    # measured: MMD^2 1.47 at the start, 0.63 after 300 steps without the term, 0.12 with it
+    assert a1 < 0.25 * b1, out                 # moved toward the prior
+    assert a1 < 0.4 * a0, out                  # and far more than without the term
+    assert sil1 > 0.3, out                     # the modes stay apart

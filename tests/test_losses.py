@@ -4,6 +4,7 @@ naive references written here with plain Python loops and ``math``."""
 import math
 import random
 
+import numpy as np
 import pytest
 import torch
 
@@ -466,3 +467,57 @@ def test_gaussian_log_prob_and_entropy_match_torch_distributions():
     # hand value: standard normal at 0 in one dim = -0.5 * log(2 pi)
     v = gaussian_log_prob(torch.zeros(1, 1), torch.zeros(1, 1), torch.zeros(1))
     assert abs(float(v) + 0.5 * math.log(2 * math.pi)) < 1e-6
+
+
+def _naive_mmd2(x, y, scales):
+    d = len(x[0])
+
+    def k(a, b):
+        sq = sum((ai - bi) ** 2 for ai, bi in zip(a, b))
+        return sum(2 * d * s / (2 * d * s + sq) for s in scales)
+    n, m = len(x), len(y)
+    kxx = sum(k(x[i], x[j]) for i in range(n) for j in range(n) if i != j) / (n * (n - 1))
+    kyy = sum(k(y[i], y[j]) for i in range(m) for j in range(m) if i != j) / (m * (m - 1))
+    kxy = sum(k(a, b) for a in x for b in y) / (n * m)
+    return kxx + kyy - 2 * kxy
+
+
+def test_mmd2_hand_two_points_each():
+    # x = {0, 1}, y = {0, 3} on a line, one scale C = 2 * 1 * 1 = 2: k = 2 / (2 + d^2)
+    from common.gaussian import mmd2
+    kxx, kyy = 2 / 3, 2 / 11
+    kxy = (1 + 2 / 11 + 2 / 3 + 2 / 6) / 4
+    want = kxx + kyy - 2 * kxy
+    got = mmd2(np.array([[0.0], [1.0]]), np.array([[0.0], [3.0]]), scales=(1.0,))
+    assert got == pytest.approx(want, abs=1e-12)
+
+
+def test_mmd2_against_naive_reference_numpy_and_torch():
+    from common.gaussian import MMD_SCALES, mmd2
+    rng = np.random.default_rng(3)
+    for n, m, d in ((5, 7, 2), (9, 4, 3)):
+        x, y = rng.normal(size=(n, d)), rng.normal(1.0, 2.0, size=(m, d))
+        want = _naive_mmd2(x.tolist(), y.tolist(), MMD_SCALES)
+        assert mmd2(x, y) == pytest.approx(want, abs=1e-10)
+        assert float(mmd2(torch.from_numpy(x), torch.from_numpy(y))) == pytest.approx(want, abs=1e-10)
+    with pytest.raises(ValueError, match="at least 2"):
+        mmd2(np.zeros((1, 2)), np.zeros((5, 2)))
+
+
+def test_mmd2_near_zero_for_one_distribution_and_grows_with_shift():
+    from common.gaussian import mmd2
+    rng = np.random.default_rng(0)
+    y = rng.standard_normal((400, 2))
+    same = mmd2(rng.standard_normal((400, 2)), y)
+    assert abs(same) < 0.01
+    shifted = [mmd2(rng.standard_normal((400, 2)) + s, y) for s in (0.5, 1.0, 2.0)]
+    assert same < shifted[0] < shifted[1] < shifted[2]
+    # tight clusters far from the prior's spread (the failure this term addresses) are far off
+    assert mmd2(rng.normal(0.0, 0.01, size=(400, 2)), y) > 0.2
+    # its gradient moves samples toward the prior: a step along -grad lowers it
+    x = torch.tensor(rng.normal(0.0, 0.1, size=(256, 2)), requires_grad=True)
+    yt = torch.from_numpy(y)
+    loss = mmd2(x, yt)
+    loss.backward()
+    with torch.no_grad():
+        assert float(mmd2(x - 0.5 * x.grad / x.grad.norm() * 16, yt)) < float(loss)

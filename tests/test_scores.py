@@ -344,3 +344,19 @@ def test_silhouette_large_n_and_errors():
         silhouette(x, labels[:10])
     with pytest.raises(ValueError):
         silhouette(x[:, 0], labels)
+
+
+def test_precision_hand_made_trajectories():
+    refs = [np.zeros((4, 2)), np.ones((4, 2))]
+    samples = [np.zeros((4, 2)) + 0.01,          # MSE 1e-4 to ref 0: precise
+               np.ones((4, 2)) - 0.02,           # MSE 4e-4 to ref 1: precise
+               np.full((4, 2), 0.5),             # half way between the two: MSE 0.25 to both
+               np.zeros((2, 2))]                 # stops early: padded with its last point, MSE 0
+    assert scores.precision(samples, refs, 1e-3) == pytest.approx(3 / 4)
+    assert scores.precision(samples, refs, 1e-4) == pytest.approx(1 / 4)   # strict: 1e-4 is not < 1e-4
+    idx, mse = scores.nearest_reference(samples, refs)
+    assert list(idx) == [0, 1, 0, 0]             # the tie at 0.5 goes to the lowest index
+    assert mse == pytest.approx([1e-4, 4e-4, 0.25, 0.0])
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="threshold"):
+            scores.precision(samples, refs, bad)

@@ -386,3 +386,23 @@ def test_counter_with_decode_loop():
             c.add(e.reason)
     assert ok == 1 and c.total == 4
     assert {k: v for k, v in c.counts().items() if v} == {"garbage": 1, "nonfinite": 2, "keys": 1}
+
+
+def test_prior_coded_window_only_where_the_run_draws_from_the_prior():
+    """window_idx -1 (PRIOR_WINDOW) marks a prior-coded episode: valid only when the spec says
+    the run has them (prior_episodes > 0); -2 never."""
+    from dataclasses import replace
+
+    from common.trajectory import PRIOR_WINDOW
+    msg = _negative_window()                      # one step with window -1
+    assert reason_of(msg) == "bad_window"
+    with_prior = replace(SPEC, prior_codes=True)
+    r = decode_rollout(msg, with_prior, current_version=CURRENT)
+    assert int(r.window_idx.min()) == PRIOR_WINDOW
+    w = make_rollout().window_idx.copy()
+    w[0, 0] = -2
+    with pytest.raises(WireError) as e:
+        decode_rollout(pack(set_array(as_dict(), "window_idx", w)), with_prior, current_version=CURRENT)
+    assert e.value.reason == "bad_window"
+    with pytest.raises(TypeError, match="prior_codes"):
+        replace(SPEC, prior_codes=1)

@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import torch
 
 from actors.worker import RolloutWorker
@@ -68,3 +69,49 @@ def test_actor_modules_do_not_import_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
+
+
+def test_prior_episodes_code_a_share_of_episodes_from_the_prior():
+    """prior_episodes=p: an episode's window is PRIOR_WINDOW with probability p, its z is then
+    eps (the policy acts on it: log-probabilities match the torch policy at z = eps); p = 0 draws
+    no extra random numbers, so the rollout equals a worker without the option."""
+    from common.trajectory import PRIOR_WINDOW
+    learner, w0, arrays = _setup(num_envs=8)
+    ref = w0.rollout(120)
+    same = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
+                         prior_episodes=0.0)
+    same.set_weights(learner.actor_weights(), 3)
+    r0 = same.rollout(120)
+    assert np.array_equal(r0.actions, ref.actions) and np.array_equal(r0.window_idx, ref.window_idx)
+
+    w = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
+                      prior_episodes=0.5)
+    w.set_weights(learner.actor_weights(), 3)
+    r = w.rollout(400)
+    starts = np.concatenate([np.ones((1, 8), bool), r.dones[:-1]])      # first step of each episode
+    first = r.window_idx[starts]
+    share = float(np.mean(first == PRIOR_WINDOW))
+    assert 0.3 < share < 0.7, share
+    prior = r.window_idx.reshape(-1) == PRIOR_WINDOW
+    obs = torch.from_numpy(r.obs.reshape(-1, 10))
+    act = torch.from_numpy(r.actions.reshape(-1, 2))
+    eps = torch.from_numpy(r.eps.reshape(-1, 2))
+    with torch.no_grad():
+        mu, logvar = learner.nets.encoder(torch.from_numpy(arrays.window_features(np.maximum(r.window_idx, 0)
+                                                                                  .reshape(-1))))
+        z = torch.where(torch.from_numpy(prior)[:, None], eps, mu + (0.5 * logvar).exp() * eps)
+        logp = learner.nets.policy.log_prob(obs, z, act)
+    np.testing.assert_allclose(logp.numpy(), r.logp.reshape(-1), rtol=1e-4, atol=1e-4)
+
+    # the learner recomputes the same codes: z = eps on prior rows, and counts them
+    from learner.algo.learner import RolloutBatch
+    b = RolloutBatch.stack([r], traffic_spec(), arrays)
+    assert torch.equal(b.prior, torch.from_numpy(prior))
+    with torch.no_grad():
+        zl = learner.latent.code(learner.nets.encoder(b.windows), b.eps, b.prior)
+    torch.testing.assert_close(zl, z)
+    m = learner.update([r])
+    assert m["rollout/prior_coded_share"] == pytest.approx(prior.mean())
+    with pytest.raises(ValueError, match="prior_episodes"):
+        RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=1, latent_dim=2, actor_index=0, seed=0,
+                      prior_episodes=1.5)

@@ -27,8 +27,11 @@ class EncoderLatent:
 
     encodes_windows = True
 
-    def code(self, enc: tuple[torch.Tensor, torch.Tensor] | None, eps: torch.Tensor) -> torch.Tensor:
-        return reparameterize(enc[0], enc[1], eps)
+    def code(self, enc: tuple[torch.Tensor, torch.Tensor] | None, eps: torch.Tensor,
+             prior: torch.Tensor | None = None) -> torch.Tensor:
+        """``prior`` (rows,) bool marks rows of prior-coded episodes (``prior_episodes``): z = eps."""
+        z = reparameterize(enc[0], enc[1], eps)
+        return z if prior is None else torch.where(prior[:, None], eps, z)
 
     def disc_code(self, z: torch.Tensor) -> torch.Tensor:
         return z
@@ -42,7 +45,7 @@ class PriorLatent:
 
     encodes_windows = False
 
-    def code(self, enc, eps: torch.Tensor) -> torch.Tensor:
+    def code(self, enc, eps: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
         return eps
 
     def disc_code(self, z: torch.Tensor) -> torch.Tensor:

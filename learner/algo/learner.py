@@ -31,7 +31,7 @@ from common.config import TrainConfig
 from common.envs import KinematicSpec
 from common.expert_arrays import ExpertArrays
 from common.models import model_spec
-from common.trajectory import Rollout
+from common.trajectory import PRIOR_WINDOW, Rollout
 from learner.algo import losses
 from learner.algo.adversarial import (RewardInputs, make_disc_objective, make_latent, make_reward,
                                       policy_windows)
@@ -110,6 +110,7 @@ class RolloutBatch:
     dones: torch.Tensor          # (T, B)
     windows: torch.Tensor        # (N, window_dim) expert window of each step's episode code
     eps: torch.Tensor            # (N, latent)
+    prior: torch.Tensor | None   # (N,) bool: rows of prior-coded episodes (z = eps); None when there are none
     last_obs: torch.Tensor       # (B, obs_dim)
     episode_lengths: np.ndarray
     window: int
@@ -136,11 +137,14 @@ class RolloutBatch:
         T, B = obs_np.shape[:2]
         N = T * B
         eff_np = spec.effective_action(act_np.reshape(N, -1)).astype(np.float32)
+        win = cat("window_idx").reshape(N)
+        prior = win == PRIOR_WINDOW
         return cls(T=T, B=B, obs=torch.from_numpy(obs_np.reshape(N, -1)),
                    actions=torch.from_numpy(act_np.reshape(N, -1)), eff_actions=torch.from_numpy(eff_np),
                    logp_old=torch.from_numpy(cat("logp").reshape(N)), dones=torch.from_numpy(dones_np),
-                   windows=torch.from_numpy(expert.window_features(cat("window_idx").reshape(N))),
+                   windows=torch.from_numpy(expert.window_features(np.maximum(win, 0))),
                    eps=torch.from_numpy(cat("eps").reshape(N, -1)),
+                   prior=torch.from_numpy(prior) if prior.any() else None,
                    last_obs=torch.from_numpy(np.concatenate([r.last_obs for r in rollouts], axis=0)),
                    episode_lengths=np.concatenate([r.episode_lengths for r in rollouts]), window=expert.window,
                    _obs_np=obs_np, _eff_np=eff_np, _dones_np=dones_np)
@@ -231,7 +235,7 @@ class Learner:
                           policy_windows=None if ppo is None else ppo.get("policy_windows"))
         rows: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         if ppo is not None:
-            ctx.ppo_z = self.latent.code(enc.get("ppo"), ppo["eps"])
+            ctx.ppo_z = self.latent.code(enc.get("ppo"), ppo["eps"], ppo.get("prior"))
             rows["ppo"] = (ppo["obs"], ctx.ppo_z)
         for t in terms:
             r = t.policy_rows(draws[t.name], enc.get(t.name), ctx)
@@ -303,7 +307,7 @@ class Learner:
         # 2. rewards from the current discriminator, values, GAE ---------------------------------
         with torch.no_grad():
             enc = self.nets.encoder(b.windows) if self.latent.encodes_windows else None
-            z = self.latent.code(enc, b.eps)
+            z = self.latent.code(enc, b.eps, b.prior)
             dz = self.latent.disc_code(z)
             rewards, r_stats = self.reward(self.nets, RewardInputs(
                 obs=b.obs, actions=b.eff_actions, z=z, disc_z=dz, policy_windows=lambda: b.policy_windows))
@@ -332,6 +336,8 @@ class Learner:
         })
         if len(b.episode_lengths):
             metrics["rollout/episode_length"] = float(b.episode_lengths.mean())
+        if b.prior is not None:
+            metrics["rollout/prior_coded_share"] = float(b.prior.float().mean())
         return metrics
 
     def _minibatches(self, n: int, size: int, epochs: int) -> list[torch.Tensor]:
@@ -382,6 +388,8 @@ class Learner:
                   "adv": adv, "returns": returns}
         if any(t.needs_rollout for t in self.terms):
             fields["policy_windows"] = b.policy_windows
+        if b.prior is not None:
+            fields["prior"] = b.prior
         max_norm = _max_norm(cfg)
         stats = []
         for perm in perms:

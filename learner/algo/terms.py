@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from common.config import TrainConfig
-from common.gaussian import reparameterize
+from common.gaussian import mmd2, reparameterize
 from learner.algo import losses
 from learner.algo.networks import Nets
 from learner.algo.sampler import ExpertSampler
@@ -142,7 +142,38 @@ class PosteriorTerm:
         return nll, {"loss/posterior_nll": nll.detach()}
 
 
-TERMS: dict[str, type] = {"cvae": CvaeTerm, "contrastive": ContrastiveTerm, "posterior": PosteriorTerm}
+class MmdTerm:
+    """mmd_coef * MMD^2 between the aggregate posterior and the prior: the codes of ``mmd_windows``
+    expert windows (their encoder means, or z ~ q(z | window) reparameterized, by ``mmd_codes``)
+    against as many samples of N(0, I). The
+    per-window KL of the cVAE term only pulls each posterior toward N(0, I) on its own; this term
+    asks that the codes of all windows TOGETHER look like prior samples, so that z ~ N(0, I) lands
+    where the policy was trained (the InfoVAE / WAE idea)."""
+
+    name = "mmd"
+    needs_rollout = False
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.weight, self.windows, self.latent = cfg.mmd_coef, cfg.mmd_windows, cfg.latent_dim
+        self.sampled = cfg.mmd_codes == "sampled"
+
+    def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
+        feats = torch.from_numpy(sampler.x.window_features(sampler.windows(self.windows * steps)))
+        feats = feats.view(steps, self.windows, -1)
+        noise = torch.randn((steps, 2, self.windows, self.latent), generator=gen)
+        return [{"windows": feats[i], "noise": noise[i, 0], "prior": noise[i, 1]} for i in range(steps)]
+
+    def policy_rows(self, draw, enc, ctx):
+        return None
+
+    def loss(self, draw, enc, means, ctx):
+        codes = reparameterize(enc[0], enc[1], draw["noise"]) if self.sampled else enc[0]
+        mmd = mmd2(codes, draw["prior"])
+        return self.weight * mmd, {"loss/mmd": mmd.detach()}
+
+
+TERMS: dict[str, type] = {"cvae": CvaeTerm, "contrastive": ContrastiveTerm, "posterior": PosteriorTerm,
+                          "mmd": MmdTerm}
 
 
 def make_terms(names: tuple[str, ...], cfg: TrainConfig) -> tuple[JointTerm, ...]:

@@ -26,7 +26,7 @@ import torch
 
 from common.config import TrainConfig
 from common.envs import KinematicSpec, KinematicVecEnv
-from common.gaussian import reparameterize
+from common.gaussian import mmd2, reparameterize
 from learner.algo.networks import Nets
 from learner.eval import figures, scores
 from learner.data.checkpoint import CheckpointError, load_latest
@@ -256,9 +256,14 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     codes = posterior_codes(nets, arrays, wtraj, rng)
     means = None if codes is None else codes[0]
     wmodes = held.modes[wtraj] if held.modes is not None else None
+    nearest, nearest_mse = scores.nearest_reference(cover_samples, gts)
+    result["precision"] = float(np.mean(nearest_mse < cfg.eval_precision_mse))
+    result["precision_mse"] = cfg.eval_precision_mse
+    result["aggregate_posterior"] = (None if codes is None else
+                                     aggregate_posterior(codes[0], codes[1], np.random.default_rng([seed, 2025])))
     if held.modes is not None:
         names = list(held.mode_names or [str(m) for m in range(int(held.modes.max()) + 1)])
-        sample_modes = scores.nearest_mode(cover_samples, gts, held.modes)
+        sample_modes = held.modes[nearest].astype(np.int64)
         cov = scores.mode_coverage(sample_modes, len(names))
         result["mode_coverage"] = {names[m]: cov[m] for m in range(len(names))}
         result["min_mode_share"] = min(cov)
@@ -279,6 +284,18 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     if "interpolation" in result and "figures" in result["interpolation"]:
         result["interpolation"]["figures"] = [_rel(f, run.run_dir) for f in result["interpolation"]["figures"]]
     return result
+
+
+def aggregate_posterior(mu: np.ndarray, logvar: np.ndarray, rng: np.random.Generator) -> dict:
+    """How far the codes of held-out windows, all together, are from the prior N(0, I): MMD^2
+    between codes z ~ q(z | window) and as many prior samples (the estimator of the training
+    term; about 0 when they match), the mean and covariance of the encoder means, and the mean
+    posterior standard deviation per dimension."""
+    z = reparameterize(mu, logvar, rng.standard_normal(mu.shape))
+    prior = rng.standard_normal(mu.shape)
+    return {"mmd2": float(mmd2(z, prior)), "codes": int(len(mu)),
+            "mean": mu.mean(0).tolist(), "cov": np.atleast_2d(np.cov(mu, rowvar=False)).tolist(),
+            "sigma": np.exp(0.5 * logvar).mean(0).tolist()}
 
 
 def _rel(path, run_dir: Path) -> str:
@@ -386,8 +403,49 @@ def _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, ou
     return paths
 
 
+def draw_codes(run: LoadedRun, n: int, *, from_demos: bool, rng: np.random.Generator) -> np.ndarray:
+    """``n`` codes for generation: z ~ N(0, I), or (``from_demos``) z ~ the aggregate posterior
+    of the training demonstrations, i.e. q(z | data) of a random training trajectory (a random
+    window of it for window encoders), sampled: the distribution the policy was trained on."""
+    if not from_demos:
+        return rng.standard_normal((n, run.cfg.latent_dim))
+    if not run.nets.spec.has_encoder:
+        raise ValueError(f"--from-demos: model {run.cfg.model!r} has no encoder, so its codes come from the prior "
+                         "only")
+    arrays = build_expert_arrays(run.task.train, window=run.cfg.window, history=run.task.spec.history)
+    mu, logvar = posterior_codes(run.nets, arrays, rng.integers(0, arrays.num_trajectories, size=n), rng)
+    return reparameterize(mu.astype(np.float64), logvar.astype(np.float64), rng.standard_normal(mu.shape))
+
+
+def start_point(run: LoadedRun, *, point=None, demo: int | None = None) -> np.ndarray:
+    """Where generated trajectories start: ``point`` (checked against the task's valid region),
+    the first position of training demonstration ``demo``, or by default the task's first
+    start point (its start centre when it has none)."""
+    spec = run.task.spec
+    if point is not None and demo is not None:
+        raise ValueError("give --start or --start-demo, not both")
+    if demo is not None:
+        n = run.task.train.num_trajectories
+        if not 0 <= demo < n:
+            raise ValueError(f"--start-demo {demo}: the training set has demonstrations 0..{n - 1}")
+        return np.asarray(run.task.train.positions[demo][0], dtype=np.float64)
+    if point is not None:
+        p = np.asarray(point, dtype=np.float64).reshape(-1)
+        low, high = np.asarray(spec.low, dtype=np.float64), np.asarray(spec.high, dtype=np.float64)
+        if p.shape != low.shape:
+            raise ValueError(f"--start has {p.size} values; positions of this task have {low.size}")
+        if not (np.all(p > low) and np.all(p < high)):
+            raise ValueError(f"--start {p.tolist()}: must lie strictly inside the task's valid region "
+                             f"{low.tolist()} .. {high.tolist()}")
+        return p
+    return (np.asarray(spec.start_center, dtype=np.float64) if spec.start_points is None
+            else np.asarray(spec.start_points[0], dtype=np.float64))
+
+
 def generate(run: LoadedRun, z: np.ndarray, *, steps: int | None, out_npz: Path, out_png: Path,
-             seed: int = 0) -> dict:
+             seed: int = 0, start: np.ndarray | None = None) -> dict:
+    """Roll out the policy mean (``eval_deterministic``) with each code from ``start`` (default:
+    :func:`start_point`); writes positions and codes (.npz) and a plot (.png)."""
     spec = run.task.spec
     steps = steps or spec.max_steps
     # the training horizon only bounds training episodes; generation may run longer (the
@@ -396,16 +454,15 @@ def generate(run: LoadedRun, z: np.ndarray, *, steps: int | None, out_npz: Path,
     z = np.atleast_2d(np.asarray(z, dtype=np.float64))
     if z.shape[1] != run.cfg.latent_dim:
         raise ValueError(f"--z has {z.shape[1]} values; this run's latent dimension is {run.cfg.latent_dim}")
-    start = (np.asarray(spec.start_center, dtype=np.float64)[None] if spec.start_points is None
-             else spec.start_points[:1])
+    start = start_point(run) if start is None else np.asarray(start, dtype=np.float64)
     rng = np.random.default_rng(seed)
-    pos = rollout_positions(run.nets, spec, z, np.repeat(start, len(z), axis=0), steps,
+    pos = rollout_positions(run.nets, spec, z, np.repeat(start[None], len(z), axis=0), steps,
                             deterministic=run.cfg.eval_deterministic, rng=rng)
     out_npz.parent.mkdir(parents=True, exist_ok=True)
     np.savez(out_npz, positions=pos, z=z)
     figures.plot_generated(out_png, list(pos), [f"z={np.array2string(zz, precision=2)}" for zz in z],
                            f"{Path(run.cfg.env).stem}: generated trajectories")
-    info = {"npz": str(out_npz), "png": str(out_png), "steps": steps, "z": z.tolist()}
+    info = {"npz": str(out_npz), "png": str(out_png), "steps": steps, "start": start.tolist(), "z": z.tolist()}
     if run.task.motion is not None:
         from learner.eval.motion_out import write_motion_outputs
         info["motion"] = write_motion_outputs(run.task, pos, z, out_npz.with_suffix(""),

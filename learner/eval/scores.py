@@ -17,6 +17,8 @@ points or pads it with its last point (a rollout that stopped early).
 * :class:`MinMseAccumulator`: the same running minimum, fed in chunks.
 * :func:`nearest_mode` / :func:`mode_coverage`: which expert mode each
   sample is closest to, and the share of samples per mode.
+* :func:`precision`: the share of samples within an MSE threshold of some
+  reference trajectory.
 * :func:`silhouette`: mean silhouette coefficient of encoder means by mode.
 
 Invalid inputs (wrong rank, mismatched shapes or dimensions, empty sets,
@@ -37,7 +39,9 @@ __all__ = [
     "min_mse_to_candidates",
     "r_mse",
     "s_mse",
+    "nearest_reference",
     "nearest_mode",
+    "precision",
     "mode_coverage",
     "silhouette",
     "MinMseAccumulator",
@@ -375,21 +379,15 @@ class MinMseAccumulator:
 # ---------------------------------------------------------------------------
 
 
-def nearest_mode(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], ref_modes) -> np.ndarray:
-    """Mode of the closest reference trajectory for each sample.
+def nearest_reference(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """For each sample, the closest reference trajectory and its MSE.
 
     Closeness is ``trajectory_mse(ref, sample)`` (the sample is aligned to
     the reference's length).  Ties go to the lowest reference index.
-    Returns an ``(S,)`` integer array.
+    Returns ``(index, mse)``, each of shape ``(S,)``.
     """
     ref_list = as_trajectory_list(refs, "refs")
     dim = ref_list[0].shape[1]
-    modes = np.asarray(ref_modes)
-    if modes.ndim != 1 or modes.shape[0] != len(ref_list):
-        raise ValueError(f"ref_modes must have shape ({len(ref_list)},), got shape {modes.shape}")
-    if not np.issubdtype(modes.dtype, np.integer):
-        raise ValueError(f"ref_modes must hold integers, got dtype {modes.dtype}")
-
     sample_list = as_trajectory_list(samples, "samples", dim)
     n_s = len(sample_list)
 
@@ -413,7 +411,33 @@ def nearest_mode(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], ref_
             better = (val < cur) | ((val == cur) & (cand_ref < cur_ref))
             best[a : a + step] = np.where(better, val, cur)
             best_ref[a : a + step] = np.where(better, cand_ref, cur_ref)
-    return modes[best_ref].astype(np.int64)
+    return best_ref, best
+
+
+def nearest_mode(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], ref_modes) -> np.ndarray:
+    """Mode of the closest reference trajectory (:func:`nearest_reference`) for each sample.
+    Returns an ``(S,)`` integer array."""
+    modes = _check_modes(ref_modes, len(as_trajectory_list(refs, "refs")))
+    return modes[nearest_reference(samples, refs)[0]].astype(np.int64)
+
+
+def _check_modes(ref_modes, n_refs: int) -> np.ndarray:
+    modes = np.asarray(ref_modes)
+    if modes.ndim != 1 or modes.shape[0] != n_refs:
+        raise ValueError(f"ref_modes must have shape ({n_refs},), got shape {modes.shape}")
+    if not np.issubdtype(modes.dtype, np.integer):
+        raise ValueError(f"ref_modes must hold integers, got dtype {modes.dtype}")
+    return modes
+
+
+def precision(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], threshold: float) -> float:
+    """Share of samples whose MSE to the closest reference trajectory is below ``threshold``
+    (a generated trajectory that reproduces SOME demonstration counts; one between the
+    demonstrated modes does not)."""
+    if not (np.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"threshold must be a positive finite number, got {threshold!r}")
+    _, mse = nearest_reference(samples, refs)
+    return float(np.mean(mse < threshold))
 
 
 def mode_coverage(sample_modes, num_modes: int) -> list[float]:

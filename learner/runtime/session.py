@@ -178,8 +178,11 @@ class TrainingSession:
             metrics["eval/min_mode_share"] = res["min_mode_share"]
         if res.get("silhouette") is not None:
             metrics["eval/silhouette"] = res["silhouette"]
+        metrics["eval/precision"] = res["precision"]
+        if res.get("aggregate_posterior") is not None:
+            metrics["eval/posterior_mmd2"] = res["aggregate_posterior"]["mmd2"]
         r = "n/a (no encoder)" if res["r_mse"] is None else f"{res['r_mse']:.3e}"
-        self.log(f"eval at iteration {it}: r_mse {r}  s_mse {res['s_mse']:.3e}")
+        self.log(f"eval at iteration {it}: r_mse {r}  s_mse {res['s_mse']:.3e}  precision {res['precision']:.3f}")
 
     def checkpoint(self, iteration: int) -> Path:
         bad = [n for n, t in self.learner.nets.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]

@@ -32,7 +32,7 @@ class OptionalGauge(Collector):
     def describe(self):
         yield GaugeMetricFamily(self.name, self.documentation)
 
-LOSS_TERMS = ("ppo", "value", "entropy", "cvae_nll", "cvae_kl", "contrastive", "total", "discriminator")
+LOSS_TERMS = ("ppo", "value", "entropy", "cvae_nll", "cvae_kl", "contrastive", "mmd", "total", "discriminator")
 
 
 class Telemetry:
@@ -63,6 +63,10 @@ class Telemetry:
                                      registry=r)
         self.eval_r_mse = OptionalGauge("mmgail_eval_r_mse", "Latest evaluation R-MSE (normalized)", registry=r)
         self.eval_s_mse = OptionalGauge("mmgail_eval_s_mse", "Latest evaluation S-MSE (normalized)", registry=r)
+        self.eval_precision = OptionalGauge("mmgail_eval_precision_ratio", "Latest evaluation precision (share of "
+                                            "prior samples near a held-out demonstration)", registry=r)
+        self.eval_posterior_mmd2 = OptionalGauge("mmgail_eval_posterior_mmd2", "Latest evaluation MMD^2 between "
+                                                 "the codes of held-out windows and N(0, I)", registry=r)
         self._server = None
 
     def serve(self, port: int, addr: str = "127.0.0.1"):
@@ -100,6 +104,10 @@ class Telemetry:
             self.eval_r_mse.set(m["eval/r_mse"])
         if m.get("eval/s_mse") is not None:
             self.eval_s_mse.set(m["eval/s_mse"])
+        if m.get("eval/precision") is not None:
+            self.eval_precision.set(m["eval/precision"])
+        if m.get("eval/posterior_mmd2") is not None:
+            self.eval_posterior_mmd2.set(m["eval/posterior_mmd2"])
 
 
 METRIC_NAMES = (
@@ -108,5 +116,5 @@ METRIC_NAMES = (
     "mmgail_policy_lag_versions", "mmgail_loss", "mmgail_discriminator_accuracy_ratio", "mmgail_vail_beta",
     "mmgail_vail_kl", "mmgail_reward_mean", "mmgail_update_seconds", "mmgail_env_steps_per_second",
     "mmgail_actors_alive", "mmgail_last_checkpoint_timestamp_seconds", "mmgail_eval_r_mse", "mmgail_eval_s_mse",
-    "mmgail_skipped_gradient_steps_total",
+    "mmgail_eval_precision_ratio", "mmgail_eval_posterior_mmd2", "mmgail_skipped_gradient_steps_total",
 )

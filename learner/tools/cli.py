@@ -34,22 +34,23 @@ MAX_CODE = 1e6
 MAX_LENGTH = 1_000_000
 
 
-def _parse_z(text: str) -> list[list[float]]:
+def _parse_z(text: str, flag: str = "--z") -> list[list[float]]:
     rows = []
     for part in text.split(";"):
         fields = part.split(",")
         if any(not v.strip() for v in fields):
-            raise UserError(f"--z {text!r}: an empty value; expected comma-separated numbers, e.g. 0.3,-1.2 "
+            raise UserError(f"{flag} {text!r}: an empty value; expected comma-separated numbers, e.g. 0.3,-1.2 "
                             "(several codes: ';')")
         try:
             row = [float(v) for v in fields]
         except ValueError:
-            raise UserError(f"--z {text!r}: expected comma-separated numbers, e.g. 0.3,-1.2 (several codes: ';')") from None
+            raise UserError(f"{flag} {text!r}: expected comma-separated numbers, e.g. 0.3,-1.2 (several codes: "
+                            "';')") from None
         if not all(math.isfinite(v) and abs(v) <= MAX_CODE for v in row):
-            raise UserError(f"--z {text!r}: every value must be a finite number within +-{MAX_CODE:g}")
+            raise UserError(f"{flag} {text!r}: every value must be a finite number within +-{MAX_CODE:g}")
         rows.append(row)
     if any(len(r) != len(rows[0]) for r in rows):
-        raise UserError(f"--z {text!r}: every code needs the same number of values")
+        raise UserError(f"{flag} {text!r}: every code needs the same number of values")
     return rows
 
 
@@ -118,13 +119,16 @@ def cmd_eval(args) -> int:
 
 def cmd_generate(args) -> int:
     import numpy as np
-    from learner.eval.evaluate import generate
+    from learner.eval.evaluate import draw_codes, generate, start_point
     run_dir, run = _open_run(args)
     length = args.length
+    given = [f for f, v in (("--z", args.z), ("--interpolate", args.interpolate)) if v is not None]
+    if len(given) > 1:
+        raise UserError("give either --z or --interpolate Z1 Z2, not both")
+    if given and (args.from_demos or args.samples is not None):
+        raise UserError(f"{given[0]} gives the codes; --samples / --from-demos draw them: use one or the other")
     if args.interpolate:
-        if args.z is not None:
-            raise UserError("give either --z or --interpolate Z1 Z2, not both")
-        z1, z2 = (np.asarray(_parse_z(t), dtype=np.float64) for t in args.interpolate)
+        z1, z2 = (np.asarray(_parse_z(t, "--interpolate"), dtype=np.float64) for t in args.interpolate)
         if len(z1) != 1 or len(z2) != 1:
             raise UserError("--interpolate takes two single codes, e.g. --interpolate -1,0 1,0")
         n = 5 if args.steps is None else args.steps
@@ -133,21 +137,33 @@ def cmd_generate(args) -> int:
         alpha = np.linspace(0.0, 1.0, n)[:, None]
         z = (1.0 - alpha) * z1 + alpha * z2
     else:
-        if args.z is None:
-            raise UserError("give --z CODE[;CODE...] or --interpolate Z1 Z2")
-        z = np.asarray(_parse_z(args.z), dtype=np.float64)
         if args.steps is not None:      # without --interpolate, --steps is the trajectory length
             length = args.steps if length is None else length
+        if args.z is not None:
+            z = np.asarray(_parse_z(args.z), dtype=np.float64)
+        else:
+            n = 8 if args.samples is None else args.samples
+            if not 1 <= n <= 10_000:
+                raise UserError(f"--samples {n}: must be between 1 and 10,000")
+            try:
+                z = draw_codes(run, n, from_demos=args.from_demos, rng=np.random.default_rng(args.seed))
+            except ValueError as exc:
+                raise UserError(str(exc)) from None
     if z.shape[1] != run.cfg.latent_dim:
         raise UserError(f"a code has {z.shape[1]} values; this run's latent dimension is {run.cfg.latent_dim}")
     if length is not None and not 1 <= length <= MAX_LENGTH:
         raise UserError(f"--length {length}: must be between 1 and {MAX_LENGTH:,}")
+    try:
+        start = start_point(run, point=None if args.start is None else _parse_z(args.start, "--start")[0],
+                            demo=args.start_demo)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
     out = Path(args.out) if args.out else run_dir / "generated"
     existing = [p for p in (out.with_suffix(".npz"), out.with_suffix(".png")) if p.exists()]
     if existing and not args.force:
         raise UserError(f"{existing[0]} exists; pass --force to overwrite it or choose another --out")
     info = generate(run, z, steps=length, out_npz=out.with_suffix(".npz"), out_png=out.with_suffix(".png"),
-                    seed=args.seed)
+                    seed=args.seed, start=start)
     print(json.dumps(info, indent=2))
     return 0
 
@@ -213,8 +229,13 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-figures", action="store_true")
     e.set_defaults(func=cmd_eval)
 
-    g = sub.add_parser("generate", help="generate trajectories for given latent codes")
+    g = sub.add_parser("generate", help="generate trajectories: codes drawn from the prior (default), from the "
+                       "demonstrations' codes (--from-demos), or given (--z, --interpolate)")
     g.add_argument("run_dir")
+    g.add_argument("--samples", type=int, help="codes to draw (default 8)")
+    g.add_argument("--from-demos", action="store_true",
+                   help="draw codes from the aggregate posterior of the training demonstrations (q(z | a window of "
+                   "a random demonstration)) instead of N(0, I)")
     g.add_argument("--z", help="latent code, e.g. 0.3,-1.2 (several: '0,0;1,1')")
     g.add_argument("--interpolate", nargs=2, metavar=("Z1", "Z2"),
                    help="generate along the line from code Z1 to code Z2 (--steps codes, ends included)")
@@ -223,6 +244,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--steps", type=int, help="with --interpolate: number of codes (default 5); "
                    "otherwise: trajectory length (same as --length)")
     g.add_argument("--length", type=int, help="steps to generate (default: the task's episode length)")
+    g.add_argument("--start", metavar="X,Y", help="start position (default: the task's first start point)")
+    g.add_argument("--start-demo", type=int, metavar="I", help="start where training demonstration I starts")
     g.add_argument("--out", help="output path without suffix (default: RUN_DIR/generated)")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--force", action="store_true", help="overwrite existing output files")
