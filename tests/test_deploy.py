@@ -49,7 +49,7 @@ def test_kuberay_exposes_metrics_port_and_uses_the_entry_point():
 def test_dashboard_metric_names_exist():
     dash = json.loads((DEPLOY / "grafana" / "dashboards" / "mmgail.json").read_text())
     exprs = [t["expr"] for p in dash["panels"] for t in p["targets"]]
-    used = {m for e in exprs for m in re.findall(r"mmgail_[a-z_]+", e)}
+    used = {m for e in exprs for m in re.findall(r"mmgail_[a-z0-9_]+", e)}
     assert used and used <= set(METRIC_NAMES), used - set(METRIC_NAMES)
     # and METRIC_NAMES is exactly what Telemetry registers
     registered = {m.name for m in Telemetry().registry.collect()}
