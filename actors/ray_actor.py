@@ -60,6 +60,7 @@ class RolloutActor:
                 raise RuntimeError("RolloutActor.rollout: no environment yet and no task given")
             import ray
             shared = ray.get(task[0])
+            shared["expert"].touch()     # resident now, not page by page over the run (a flat RSS)
             self.worker = RolloutWorker(spec=shared["spec"], expert=shared["expert"], **self._worker_args)
             self._version = -1
         if version != self._version:
@@ -81,8 +82,12 @@ class RolloutActor:
 
 
 def remote_actor_class(*, num_cpus: float, max_restarts: int):
+    """The Ray actor class. Task events are off for it: they only feed Ray's dashboard task list,
+    and at several rollout calls per second the GCS kept them (up to 100,000 tasks, ~1 KB each)
+    until it grew by ~85 MB in a 45-minute run."""
     import ray
-    return ray.remote(num_cpus=num_cpus, max_restarts=max_restarts, max_task_retries=0)(RolloutActor)
+    return ray.remote(num_cpus=num_cpus, max_restarts=max_restarts, max_task_retries=0,
+                      enable_task_events=False)(RolloutActor)
 
 
 def derive_seed_words(seed: int, version: int, actor: int) -> list[int]:

@@ -201,6 +201,9 @@ class TrainConfig:
                          "share cores with the learner, the learner is the bottleneck; a lower priority for the "
                          "actors keeps it from waiting on them.", lo=0, hi=19, area="runtime")
     ray_num_cpus: int = _f(2, "CPUs of the single-node Ray that local mode starts.", lo=1, hi=4096, area="runtime")
+    ray_object_store_mb: int = _f(0, "Object store (MiB) of the single-node Ray that local mode starts; 0 = sized "
+                                  "to the task (3 x its expert arrays + 64, at least 128).", lo=0, hi=1 << 20,
+                                  area="runtime")
     torch_threads: int = _f(1, "torch intra-op threads of the learner.", lo=1, hi=256, area="runtime")
     compile: str = _f("auto", "Compile the learner's joint and discriminator steps with torch.compile: 'on', 'off', "
                       "or 'auto' (on for runs of 500 or more iterations; compiling costs ~30 s once per process "

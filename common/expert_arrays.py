@@ -34,6 +34,22 @@ class ExpertArrays:
     def num_windows(self) -> int:
         return int(self.window_offsets[-1])
 
+    def touch(self) -> int:
+        """Read one byte of every memory page of the arrays, so that a process mapping them from
+        Ray's shared object store has them all resident at once (an actor otherwise maps them a
+        page at a time as its random windows reach them, and its RSS creeps up for half an hour,
+        by up to their size per actor). Returns the bytes touched."""
+        page = 4096
+        for a in (self.states, self.actions, self.step_offsets, self.window_offsets):
+            flat = a.reshape(-1).view(np.uint8)
+            int(flat[::page].sum())
+        return self.nbytes
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of its arrays (what it occupies in Ray's object store)."""
+        return sum(a.nbytes for a in (self.states, self.actions, self.step_offsets, self.window_offsets))
+
     @property
     def window_dim(self) -> int:
         return self.window * (self.states.shape[1] + self.actions.shape[1])

@@ -360,3 +360,20 @@ def test_sigkill_of_a_local_mode_learner_leaves_no_ray_process(tmp_path):
     time.sleep(10)
     left = [pid for pid, start in tree.items() if alive(pid, start)]
     assert left == [], left
+
+
+def test_local_object_store_is_sized_to_the_task():
+    from common.config import TrainConfig
+    from learner.runtime.ray_service import local_object_store_bytes
+    MiB = 2**20
+    cfg = TrainConfig()
+    assert local_object_store_bytes(cfg, 36 * MiB) == 3 * 36 * MiB + 64 * MiB   # circle's expert arrays
+    assert local_object_store_bytes(cfg, 1 * MiB) == 128 * MiB                  # the floor
+    assert local_object_store_bytes(cfg.replace(ray_object_store_mb=500), 36 * MiB) == 500 * MiB
+
+
+def test_rollout_actors_report_no_task_events():
+    """Task events of rollout calls would pile up in Ray's GCS (its memory grew ~85 MB in 45 min)."""
+    from actors.ray_actor import remote_actor_class
+    cls = remote_actor_class(num_cpus=0.25, max_restarts=1)
+    assert cls._default_options.get("enable_task_events") is False

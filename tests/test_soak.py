@@ -47,6 +47,22 @@ def _tree_rss(pid: int) -> int:
     return total
 
 
+def _tree_pss(pid: int) -> int:
+    """Proportional set size of the tree: a page shared by k processes counts 1/k in each (the
+    object store's pages, mapped by every actor, count once in total, not once per actor)."""
+    from learner.runtime.watchdog import process_tree
+    total = 0
+    for p in [pid, *process_tree(pid)]:
+        try:
+            for line in Path(f"/proc/{p}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    total += int(line.split()[1]) * 1024
+                    break
+        except OSError:
+            pass
+    return total
+
+
 def _actor_pids(pid: int) -> list[int]:
     from learner.runtime.watchdog import process_tree
     out = []
@@ -140,7 +156,7 @@ def test_soak(tmp_path):
                     os.kill(rng.choice(pids), signal.SIGKILL)
                     kills += 1
                 next_kill = time.monotonic() + 180
-            rss.append((time.monotonic(), _tree_rss(proc.pid)))
+            rss.append((time.monotonic(), _tree_rss(proc.pid), _tree_pss(proc.pid)))
             time.sleep(10)
     finally:
         stop.set()
@@ -154,19 +170,23 @@ def test_soak(tmp_path):
     walls = np.array([m["time/wall_s"] for m in lines])
     gaps = np.diff(walls)
     warmup_s = min(300.0, 30.0 * minutes)          # 5 min of a 45-min soak; less for a short smoke run
-    warm = [r for t, r in rss if t - rss[0][0] > warmup_s] or [r for _, r in rss]
+    warm = [row for row in rss if row[0] - rss[0][0] > warmup_s] or rss
+    warm_rss, warm_pss = [row[1] for row in warm], [row[2] for row in warm]
     last = lines[-1]
     summary = {"minutes": minutes, "iterations": last["iteration"], "max_gap_s": float(gaps.max()),
                "actors_killed": kills, "actor_restarts_counted": last.get("actors/restarts"),
                "messages_sent": sent[0], "messages_rejected": last.get("stream/rejected"),
                "rejected_by_reason": {k.split("/")[-1]: v for k, v in last.items() if k.startswith("stream/rejected/")},
-               "rss_after_warmup_first_mb": warm[0] / 2**20, "rss_after_warmup_max_mb": max(warm) / 2**20,
-               "rss_growth": max(warm) / warm[0] - 1.0}
+               "rss_after_warmup_first_mb": warm_rss[0] / 2**20, "rss_after_warmup_max_mb": max(warm_rss) / 2**20,
+               "rss_growth": max(warm_rss) / warm_rss[0] - 1.0,
+               "pss_after_warmup_first_mb": warm_pss[0] / 2**20, "pss_after_warmup_max_mb": max(warm_pss) / 2**20,
+               "pss_growth": max(warm_pss) / warm_pss[0] - 1.0}
     print(json.dumps(summary, indent=2))
     if os.environ.get("MMGAIL_SOAK_JSON"):
         Path(os.environ["MMGAIL_SOAK_JSON"]).write_text(json.dumps(summary, indent=2) + "\n")
     assert summary["max_gap_s"] <= 10.0
     assert summary["rss_growth"] < 0.05
+    assert summary["pss_growth"] < 0.05
     assert summary["actor_restarts_counted"] >= kills
     # every fuzz message is rejected and counted (none is valid); a few may still be in flight
     assert summary["messages_rejected"] >= 0.95 * sent[0]

@@ -59,8 +59,21 @@ def _drop_local_auth_notice(record) -> bool:
     return not str(record.msg).startswith("Token authentication is disabled for this Ray cluster")
 
 
-def connect_ray(cfg: TrainConfig, address: str | None, log) -> bool:
-    """Start (local mode) or attach to (cluster mode) Ray. Returns True if we started it."""
+def local_object_store_bytes(cfg: TrainConfig, task_bytes: int) -> int:
+    """Object store of the single-node Ray that local mode starts: ``ray_object_store_mb``, or
+    (0, the default) sized to what the run puts there: the task (expert arrays, shared by every
+    actor) three times over plus 64 MiB for the weights of the versions in flight, at least 128
+    MiB. Ray's own default (30 % of the machine's memory) lets its allocator hand out fresh pages
+    for every new weights object for a long time; each actor maps every page it has read, so the
+    process tree's RSS crept up (+13 % in 45 minutes, shared pages counted once per actor)."""
+    if cfg.ray_object_store_mb:
+        return cfg.ray_object_store_mb * 2**20
+    return max(128 * 2**20, 3 * int(task_bytes) + 64 * 2**20)
+
+
+def connect_ray(cfg: TrainConfig, address: str | None, log, *, object_store_bytes: int | None = None) -> bool:
+    """Start (local mode) or attach to (cluster mode) Ray. Returns True if we started it.
+    ``object_store_bytes`` sizes local mode's object store (None: Ray's default)."""
     if address is None:
         address = os.environ.get("RAY_ADDRESS") or None
     if address is None:
@@ -74,7 +87,7 @@ def connect_ray(cfg: TrainConfig, address: str | None, log) -> bool:
         # prepare_local_ray_env); Ray's warning about it is the one line of known noise dropped
         logging.getLogger("ray._private.node").addFilter(_drop_local_auth_notice)
         ray.init(num_cpus=cfg.ray_num_cpus, include_dashboard=False, log_to_driver=True,
-                 configure_logging=True, logging_level="warning")
+                 configure_logging=True, logging_level="warning", object_store_memory=object_store_bytes)
         log(f"local mode: started a single-node Ray with num_cpus={cfg.ray_num_cpus} on 127.0.0.1")
         return True
     ray.init(address=address, logging_level="warning")
@@ -198,7 +211,7 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
         mport = _serve_metrics(tel, cfg, log)   # first: a busy port fails before the run dir is written
         s = TrainingSession.open(cfg, run_dir, resume=resume, runtime=f"ray ({cfg.mode})", log=log)
         stack.callback(s.close)
-        if connect_ray(cfg, address, log):
+        if connect_ray(cfg, address, log, object_store_bytes=local_object_store_bytes(cfg, s.expert.nbytes)):
             import ray
             stack.callback(stop_watchdog, start_watchdog())   # runs after ray.shutdown (LIFO)
             stack.callback(ray.shutdown)
