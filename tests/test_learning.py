@@ -19,7 +19,8 @@ def _silhouette(learner, arrays, modes_of_traj, rng):
 
 def test_encoder_separates_circle_modes_with_cvae_and_contrastive_steps():
     es = generate_experts("circle", per_mode=48, seed=3)
-    cfg = TrainConfig(demos_per_mode=48, lr=1e-3, seed=0)
+    # the paper's terms alone (the MMD term spreads the clusters over N(0, I): its own test below)
+    cfg = TrainConfig(demos_per_mode=48, lr=1e-3, seed=0, mmd_coef=0.0)
     arrays = build_expert_arrays(es, window=cfg.window, history=5)
     learner = Learner(cfg, circle_spec(), arrays)
     rng = np.random.default_rng(0)
