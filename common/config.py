@@ -150,10 +150,9 @@ class TrainConfig:
                                "of the encoder of an expert window, so the policy also learns (judged by the "
                                "discriminator) where prior samples land; 0 = the paper's model.",
                                lo=0, hi=1, area="algorithm")
-    mmd_coef: float = _f(0.0, "Weight of MMD^2 between the encoder means of expert windows (all together: the "
+    mmd_coef: float = _f(10.0, "Weight of MMD^2 between the encoder means of expert windows (all together: the "
                          "aggregate posterior) and N(0, I), so that prior samples land where the policy learned "
-                         "(0 = off, the paper's model; 10 on circle: precision x6, see the README's quality "
-                         "results).", lo=0, area="algorithm")
+                         "(0 = off, the paper's model; see the README's quality results).", lo=0, area="algorithm")
     mmd_codes: str = _f("means", "What the MMD term compares with N(0, I): the encoder 'means' of the windows, or "
                         "codes 'sampled' from q(z | window).", choices=("means", "sampled"), area="algorithm")
     mmd_windows: int = _f(128, "Expert windows (and as many prior samples) per joint step for the MMD term.",
