@@ -12,7 +12,7 @@ import torch
 
 from common.config import TrainConfig
 from common.expert_arrays import build_expert_arrays
-from common.gaussian import reparameterize
+from common.gaussian import mmd2, reparameterize
 from common.models import MODEL_NAMES, REGISTRY, model_spec
 from learner.algo import losses
 from learner.algo.learner import Learner
@@ -52,7 +52,7 @@ def test_batched_joint_step_equals_separate_passes():
     nets, cfg = learner.nets, learner.cfg
     windows, eps, obs, acts = _ppo_minibatch(learner)
     draws = learner.draw_joint(1)[0]
-    assert set(draws) == {"cvae", "contrastive"}
+    assert set(draws) == {"cvae", "contrastive", "mmd"}
 
     def surrogate(z, mean):       # any differentiable use of the PPO rows' codes and means
         return (mean * torch.linspace(-1, 1, mean.shape[-1])).sum() + 0.1 * z.pow(2).sum()
@@ -79,12 +79,14 @@ def test_batched_joint_step_equals_separate_passes():
     m1, _ = nets.encoder(co["windows"][:cfg.sia_pairs])
     m2, _ = nets.encoder(co["windows"][cfg.sia_pairs:])
     sia = losses.contrastive_loss(m1, m2, co["y"], cfg.sia_margin)
-    total_sep = cfg.vae_coef * cvae + cfg.sia_coef * sia + surrogate(z_sep, mean_sep)
+    mm = draws["mmd"]
+    mmd = mmd2(nets.encoder(mm["windows"])[0], mm["prior"])          # mmd_codes = "means"
+    total_sep = cfg.vae_coef * cvae + cfg.sia_coef * sia + cfg.mmd_coef * mmd + surrogate(z_sep, mean_sep)
     nets.zero_grad(set_to_none=True)
     total_sep.backward()
     g_sep = _grads(learner)
 
-    assert set(stats) == {"loss/cvae_nll", "loss/cvae_kl", "loss/contrastive"}
+    assert set(stats) == {"loss/cvae_nll", "loss/cvae_kl", "loss/contrastive", "loss/mmd"}
     torch.testing.assert_close(total_batched, total_sep, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(z, z_sep, rtol=1e-6, atol=1e-6)
     for k in g_sep:
@@ -94,7 +96,7 @@ def test_batched_joint_step_equals_separate_passes():
 
 def _ppo_only_encoder_grad(model: str) -> float:
     """Gradient norm reaching the window encoder from the PPO surrogate alone (terms off)."""
-    learner = _learner(model, vae_coef=0.0, sia_coef=0.0, info_coef=0.0)
+    learner = _learner(model, vae_coef=0.0, sia_coef=0.0, info_coef=0.0, mmd_coef=0.0)
     assert learner.terms == ()
     windows, eps, obs, acts = _ppo_minibatch(learner)
     assert learner.draw_joint(1) == [{}]
