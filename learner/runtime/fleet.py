@@ -9,6 +9,10 @@ import time
 from common.config import TrainConfig
 from learner.runtime.telemetry import Telemetry
 
+# failed calls in a row after which an actor is given up and replaced, whatever Ray's restart
+# budget says (a restart that never comes back)
+REPLACE_AFTER_STREAK = 4
+
 
 class Fleet:
     """The rollout actors, their in-flight calls and their failures."""
@@ -27,7 +31,8 @@ class Fleet:
         self.restarts = 0
         self.replacements = 0
         self.pids: dict[int, int] = {}
-        self.failures: dict[int, int] = {}
+        self.failures: dict[int, int] = {}   # deaths counted since the actor was (re)created
+        self.streak: dict[int, int] = {}     # calls failed in a row since its last good answer
         self.nodes: dict[int, str | None] = {}
 
     def _new(self, i: int):
@@ -55,6 +60,7 @@ class Fleet:
                 ack = self.ray.get(ref)
                 self.pids[i] = ack["pid"]
                 self.nodes[i] = ack.get("node")
+                self.streak[i] = 0
                 acks.append(ack)
             except self.ray.exceptions.RayActorError as exc:
                 self._failed(i, f"actor {i} died ({type(exc).__name__})")
@@ -73,22 +79,32 @@ class Fleet:
         return acks, failed
 
     def _failed(self, i: int, why: str) -> None:
-        """Count a failure; Ray restarts the actor ``max_restarts`` times, after that it is
-        replaced by a new actor (same index, fresh restart budget)."""
-        self.restarts += 1
-        self.tel.actor_restarts.labels(actor=str(i)).inc()
-        self.failures[i] = self.failures.get(i, 0) + 1
-        if self.failures[i] > self.cfg.max_restarts:
+        """A failed call of actor ``i``. Only the first failure after a good answer counts as a
+        death (``actors/restarts``): calls that fail again while Ray is still restarting it are
+        the same death. Ray restarts an actor ``max_restarts`` times; after that, or after
+        ``REPLACE_AFTER_STREAK`` failed calls in a row, it is replaced by a new actor (same
+        index, fresh restart budget)."""
+        streak = self.streak.get(i, 0) + 1
+        self.streak[i] = streak
+        if streak == 1:
+            self.restarts += 1
+            self.tel.actor_restarts.labels(actor=str(i)).inc()
+            self.failures[i] = self.failures.get(i, 0) + 1
+        if self.failures[i] > self.cfg.max_restarts or streak >= REPLACE_AFTER_STREAK:
             try:
                 self.ray.kill(self.handles[i], no_restart=True)
             except Exception:
                 pass
             self.handles[i] = self._new(i)
             self.failures[i] = 0
+            self.streak[i] = 0
             self.replacements += 1
-            self.log(f"{why}; out of Ray restarts, replaced by a new actor")
-        else:
+            self.log(f"{why}; out of Ray restarts, replaced by a new actor" if streak == 1 else
+                     f"{why}; {streak} calls failed in a row, replaced by a new actor")
+        elif streak == 1:
             self.log(f"{why}; Ray restarts it ({self.failures[i]}/{self.cfg.max_restarts})")
+        else:
+            self.log(f"{why} again while restarting (call {streak} in a row; not counted again)")
 
     def alive(self) -> int:
         return len(self.handles)
