@@ -360,3 +360,16 @@ def test_precision_hand_made_trajectories():
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="threshold"):
             scores.precision(samples, refs, bad)
+
+
+def test_precision_by_mode_hand_made():
+    modes = np.array([0, 0, 0, 2, 2])
+    mse = np.array([1e-4, 5e-3, 2e-4, 9e-4, 1e-3])
+    # mode 0: two of three below 1e-3; mode 1: no sample; mode 2: 9e-4 < 1e-3, 1e-3 is not
+    assert scores.precision_by_mode(modes, mse, 1e-3, 3) == [pytest.approx(2 / 3), None, pytest.approx(0.5)]
+    with pytest.raises(ValueError, match="shape"):
+        scores.precision_by_mode(modes, mse[:4], 1e-3, 3)
+    with pytest.raises(ValueError, match="threshold"):
+        scores.precision_by_mode(modes, mse, 0.0, 3)
+    with pytest.raises(ValueError, match="range"):
+        scores.precision_by_mode(modes, mse, 1e-3, 2)

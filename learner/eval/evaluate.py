@@ -267,6 +267,8 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
         cov = scores.mode_coverage(sample_modes, len(names))
         result["mode_coverage"] = {names[m]: cov[m] for m in range(len(names))}
         result["min_mode_share"] = min(cov)
+        by_mode = scores.precision_by_mode(sample_modes, nearest_mse, cfg.eval_precision_mse, len(names))
+        result["precision_by_mode"] = {names[m]: by_mode[m] for m in range(len(names))}
         result["silhouette"] = (scores.silhouette(means, wmodes)
                                 if means is not None and len(np.unique(wmodes)) > 1 else None)
     else:

@@ -440,6 +440,19 @@ def precision(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], thresho
     return float(np.mean(mse < threshold))
 
 
+def precision_by_mode(sample_modes, mse, threshold: float, num_modes: int) -> list[float | None]:
+    """Per mode m: the share of the samples assigned to m (their closest reference is of mode m)
+    whose MSE to that reference is below ``threshold``; None for a mode with no sample. Says
+    WHICH mode is drawn imprecisely when :func:`precision` is low."""
+    if not (np.isfinite(threshold) and threshold > 0):
+        raise ValueError(f"threshold must be a positive finite number, got {threshold!r}")
+    shares = mode_coverage(sample_modes, num_modes)          # validates the modes
+    m, err = np.asarray(sample_modes), np.asarray(mse, dtype=np.float64)
+    if err.shape != m.shape:
+        raise ValueError(f"mse must have the shape of sample_modes {m.shape}, got {err.shape}")
+    return [None if shares[k] == 0 else float(np.mean(err[m == k] < threshold)) for k in range(len(shares))]
+
+
 def mode_coverage(sample_modes, num_modes: int) -> list[float]:
     """Share of samples per mode (length ``num_modes``, sums to 1)."""
     if isinstance(num_modes, bool) or int(num_modes) != num_modes or int(num_modes) < 1:
