@@ -123,6 +123,8 @@ class TrainConfig:
     lr: float = _f(1e-4, "Adam step size of the joint policy+encoder optimizer.",
                    lo=0, lo_open=True, hi=1, area="algorithm")
     value_lr: float = _f(1e-4, "Adam step size of the value network.", lo=0, lo_open=True, hi=1, area="algorithm")
+    lr_anneal: bool = _f(False, "Anneal lr, value_lr and disc_lr linearly to 0 over the run's iterations (the "
+                         "paper: constant).", area="algorithm")
     epochs: int = _f(4, "PPO epochs over each batch.", lo=1, hi=10000, area="algorithm")
     minibatch: int = _f(64, "PPO minibatch size (samples).", lo=1, hi=10000000, area="algorithm")
     clip: float = _f(0.2, "PPO ratio clip.", lo=0, lo_open=True, hi=1, area="algorithm")

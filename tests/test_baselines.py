@@ -242,3 +242,28 @@ def test_trajectory_encoder_ignores_padding():
             m1, v1 = enc(o1, a1, l1)
             torch.testing.assert_close(mu[i:i + 1], m1, atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(lv[i:i + 1], v1, atol=1e-5, rtol=1e-5)
+
+
+def test_lr_anneal_scales_every_step_size_linearly_and_only_when_asked():
+    """lr_anneal: update k (k = policy version before it) runs with each Adam step size times
+    1 - k / iterations; off, the step sizes stay as configured; a resumed learner continues the
+    schedule from its version."""
+    cfg, task, expert, learner = _setup("ours", iterations=4, lr_anneal=True, lr=2e-4, value_lr=3e-4, disc_lr=5e-4)
+    _, batch = _batch(cfg, task, expert, learner)
+    seen = []
+    for _ in range(3):
+        m = learner.update(batch)
+        seen.append((m["learner/lr_fraction"], learner.opt_pe.param_groups[0]["lr"],
+                     learner.opt_v.param_groups[0]["lr"], learner.opt_d.param_groups[0]["lr"]))
+    for k, (frac, lr, vlr, dlr) in enumerate(seen):
+        f = 1 - k / 4
+        assert frac == pytest.approx(f) and lr == pytest.approx(2e-4 * f)
+        assert vlr == pytest.approx(3e-4 * f) and dlr == pytest.approx(5e-4 * f)
+    resumed = Learner(cfg, task.spec, expert)
+    resumed.load_state_dict(learner.state_dict())
+    assert resumed.update(batch)["learner/lr_fraction"] == pytest.approx(1 - 3 / 4)
+    cfg2, task2, expert2, plain = _setup("ours", iterations=4, lr=2e-4)
+    _, batch2 = _batch(cfg2, task2, expert2, plain)
+    for _ in range(2):
+        assert plain.update(batch2)["learner/lr_fraction"] == 1.0
+    assert plain.opt_pe.param_groups[0]["lr"] == 2e-4 and plain.opt_d.param_groups[0]["lr"] == cfg2.disc_lr

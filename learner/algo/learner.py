@@ -297,6 +297,17 @@ class Learner:
         return stats
 
     # -- the update ------------------------------------------------------------------------
+    def _anneal_step_sizes(self) -> float:
+        """With ``lr_anneal``, every Adam step size of the update is its configured value times
+        1 - version / iterations (linear to 0 at the last iteration; a function of the policy
+        version alone, so a resumed run continues the same schedule). Returns the fraction."""
+        cfg = self.cfg
+        frac = max(0.0, 1.0 - self.version / cfg.iterations) if cfg.lr_anneal else 1.0
+        for opt, base in ((self.opt_pe, cfg.lr), (self.opt_v, cfg.value_lr), (self.opt_d, cfg.disc_lr)):
+            for group in opt.param_groups:
+                group["lr"] = base * frac
+        return frac
+
     def update(self, rollouts: Sequence[Rollout]) -> dict[str, float]:
         if self.model.trainer != "adversarial":
             raise RuntimeError(f"update: model {self.model.name!r} is trained by {self.model.trainer}, not from "
@@ -317,6 +328,7 @@ class Learner:
             adv, returns = losses.gae(rewards * self.cfg.reward_scale, values, b.dones, last_values,
                                       self.cfg.gamma, self.cfg.gae_lambda)
         # 3. discriminator; 4. policy + encoder (and value) ----------------------------------------
+        lr_frac = self._anneal_step_sizes()
         skipped_before = self.skipped_steps
         d_stats = self._update_discriminator(b, dz)
         p_stats = self._update_policy_encoder(b, adv.reshape(b.N), returns.reshape(b.N))
@@ -329,6 +341,7 @@ class Learner:
             "value/mean": float(values.mean()),
             "policy/log_std": float(self.nets.policy.clamped_log_std().mean().detach()),
             "policy/version": float(self.version),
+            "learner/lr_fraction": lr_frac,
             "rollout/steps": float(b.N),
             "rollout/episodes": float(len(b.episode_lengths)),
             "time/update_s": time.perf_counter() - t0,
