@@ -162,7 +162,9 @@ class TrainConfig:
     # --- discriminator ------------------------------------------------------------------
     discriminator: str = _f("vail", "Discriminator: 'vail' (information bottleneck) or 'gail' (plain).",
                             choices=("vail", "gail"), area="algorithm")
-    disc_lr: float = _f(1e-4, "Adam step size of the discriminator.", lo=0, lo_open=True, hi=1, area="algorithm")
+    disc_lr: float = _f(4e-4, "Adam step size of the discriminator (the paper: 1e-4, as the policy; at 4e-4 prior "
+                        "samples reproduce the demonstrations more often: the README's quality results).",
+                        lo=0, lo_open=True, hi=1, area="algorithm")
     disc_epochs: int = _f(1, "Discriminator passes over each policy batch.", lo=1, hi=10000, area="algorithm")
     disc_minibatch: int = _f(128, "Discriminator minibatch (policy samples; as many expert samples).",
                              lo=1, hi=10000000, area="algorithm")

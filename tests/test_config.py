@@ -364,3 +364,14 @@ def test_control_characters_round_trip(tmp_path):
     p = tmp_path / "r.toml"
     p.write_text(cfg.to_toml())
     assert TrainConfig.load(p) == cfg
+
+
+def test_the_paper_preset_switches_off_exactly_what_mmgail_adds():
+    """docs/paper.toml is the paper's model: it differs from the defaults in the keys the README
+    names as mmgail's additions, and sets each to the paper's value."""
+    from pathlib import Path
+    paper = TrainConfig.load(Path(__file__).resolve().parents[1] / "docs" / "paper.toml")
+    default = TrainConfig()
+    differ = {k for k, v in paper.to_dict().items() if default.to_dict()[k] != v}
+    assert differ == {"mmd_coef", "disc_lr"}
+    assert paper.mmd_coef == 0.0 and paper.disc_lr == paper.lr == 1e-4
