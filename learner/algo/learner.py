@@ -302,7 +302,9 @@ class Learner:
         1 - version / iterations (linear to 0 at the last iteration; a function of the policy
         version alone, so a resumed run continues the same schedule). Returns the fraction."""
         cfg = self.cfg
-        frac = max(0.0, 1.0 - self.version / cfg.iterations) if cfg.lr_anneal else 1.0
+        if not cfg.lr_anneal:
+            return 1.0      # the optimizers keep the step sizes they were built with
+        frac = max(0.0, 1.0 - self.version / cfg.iterations)
         for opt, base in ((self.opt_pe, cfg.lr), (self.opt_v, cfg.value_lr), (self.opt_d, cfg.disc_lr)):
             for group in opt.param_groups:
                 group["lr"] = base * frac
