@@ -125,6 +125,10 @@ class TrainConfig:
     value_lr: float = _f(1e-4, "Adam step size of the value network.", lo=0, lo_open=True, hi=1, area="algorithm")
     lr_anneal: bool = _f(False, "Anneal lr, value_lr and disc_lr linearly to 0 over the run's iterations (the "
                          "paper: constant).", area="algorithm")
+    average_decay: float = _f(0.0, "Decay of an exponential moving average of the policy and encoder weights, "
+                              "taken after every update and used by evaluation and generation (training rolls "
+                              "out the current weights); 0 = off, 0.99 weighs the last ~100 updates.",
+                              lo=0, hi=0.9999, area="algorithm")
     epochs: int = _f(4, "PPO epochs over each batch.", lo=1, hi=10000, area="algorithm")
     minibatch: int = _f(64, "PPO minibatch size (samples).", lo=1, hi=10000000, area="algorithm")
     clip: float = _f(0.2, "PPO ratio clip.", lo=0, lo_open=True, hi=1, area="algorithm")
@@ -159,6 +163,20 @@ class TrainConfig:
                         "codes 'sampled' from q(z | window).", choices=("means", "sampled"), area="algorithm")
     mmd_windows: int = _f(128, "Expert windows (and as many prior samples) per joint step for the MMD term.",
                           lo=2, hi=100000, area="algorithm")
+    corrective_coef: float = _f(0.2, "Weight of the corrective term: the policy's NLL, at expert states moved off "
+                                "the path (their history translated across it), of the action that steps back to the "
+                                "expert's next position; demonstrations alone never show a way back (0 = off, the "
+                                "paper's model; see the README's quality results).", lo=0, area="algorithm")
+    corrective_scale: float = _f(1.0, "Standard deviation, per axis, of the corrective term's offsets, in units of the "
+                                 "mean length of an expert step.", lo=0, lo_open=True, hi=1000, area="algorithm")
+    corrective_drift: float = _f(0.5, "Standard deviation, per axis, of how fast the corrective term's translated "
+                                 "histories drift across the path per step back in time, in units of the mean "
+                                 "length of an expert step (0 = the whole history shifted alike).", lo=0, hi=1000,
+                                 area="algorithm")
+    corrective_windows: int = _f(16, "Expert windows (for the codes) per joint step for the corrective term.",
+                                 lo=1, hi=100000, area="algorithm")
+    corrective_steps: int = _f(8, "Translated (s, a) steps drawn from each corrective window's trajectory.",
+                               lo=1, hi=10000, area="algorithm")
     # --- discriminator ------------------------------------------------------------------
     discriminator: str = _f("vail", "Discriminator: 'vail' (information bottleneck) or 'gail' (plain).",
                             choices=("vail", "gail"), area="algorithm")

@@ -267,3 +267,48 @@ def test_lr_anneal_scales_every_step_size_linearly_and_only_when_asked():
     for _ in range(2):
         assert plain.update(batch2)["learner/lr_fraction"] == 1.0
     assert plain.opt_pe.param_groups[0]["lr"] == 2e-4 and plain.opt_d.param_groups[0]["lr"] == cfg2.disc_lr
+
+
+def test_weight_average_follows_a_naive_ema_and_eval_loads_it(tmp_path):
+    """average_decay d: after each update every policy and encoder parameter's average is
+    d * avg + (1 - d) * current (a naive loop over copies reproduces it); the value net and the
+    discriminator are not averaged; a resumed learner continues the same average; load_run gives
+    the average by default and the current weights with weights="current"."""
+    from learner.eval.evaluate import load_run
+    from learner.runtime.offline import train_offline
+    d = 0.8
+    cfg, task, expert, learner = _setup("ours", average_decay=d)
+    _, batch = _batch(cfg, task, expert, learner)
+    names = [f"{net}.{k}" for net in ("policy", "encoder") for k, _ in getattr(learner.nets, net).named_parameters()]
+    live = dict(learner.nets.named_parameters())
+    naive = {k: live[k].detach().clone() for k in names}
+    for _ in range(3):
+        learner.update(batch)
+        for k in names:
+            naive[k] = d * naive[k] + (1 - d) * live[k].detach()
+    avg = learner.average.state_dict()["params"]
+    assert sorted(avg) == sorted(names)
+    assert not any(k.startswith(("value.", "disc.")) for k in avg)
+    for k in names:
+        torch.testing.assert_close(avg[k], naive[k], rtol=1e-6, atol=1e-7)
+    assert any(not torch.allclose(avg[k], live[k]) for k in names)     # the average lags the weights
+    resumed = Learner(cfg, task.spec, expert)
+    resumed.load_state_dict(learner.state_dict())
+    resumed.update(batch)
+    mine = dict(resumed.nets.named_parameters())
+    for k in names:
+        torch.testing.assert_close(resumed.average.params[k], d * naive[k] + (1 - d) * mine[k].detach(),
+                                   rtol=1e-6, atol=1e-7)
+    off = _setup("ours")[3]
+    assert off.average is None and "average" not in off.state_dict()
+
+    cfg_bc = TrainConfig(**{**SMALL, "model": "bc", "bc_iterations": 6, "checkpoint_every": 6,
+                            "average_decay": 0.5})
+    train_offline(cfg_bc, tmp_path / "bc", log=lambda m: None)
+    run_avg, run_cur = load_run(tmp_path / "bc"), load_run(tmp_path / "bc", weights="current")
+    assert run_avg.weights == "average" and run_cur.weights == "current"
+    w_avg, w_cur = run_avg.nets.policy.net[0].weight, run_cur.nets.policy.net[0].weight
+    assert not torch.allclose(w_avg, w_cur)
+    torch.testing.assert_close(run_avg.nets.value.net[0].weight, run_cur.nets.value.net[0].weight)
+    with pytest.raises(ValueError, match="weights must be one of"):
+        load_run(tmp_path / "bc", weights="best")

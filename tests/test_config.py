@@ -373,5 +373,5 @@ def test_the_paper_preset_switches_off_exactly_what_mmgail_adds():
     paper = TrainConfig.load(Path(__file__).resolve().parents[1] / "docs" / "paper.toml")
     default = TrainConfig()
     differ = {k for k, v in paper.to_dict().items() if default.to_dict()[k] != v}
-    assert differ == {"mmd_coef", "disc_lr"}
-    assert paper.mmd_coef == 0.0 and paper.disc_lr == paper.lr == 1e-4
+    assert differ == {"mmd_coef", "disc_lr", "corrective_coef"}
+    assert paper.mmd_coef == 0.0 and paper.disc_lr == paper.lr == 1e-4 and paper.corrective_coef == 0.0

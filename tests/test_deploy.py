@@ -89,10 +89,11 @@ def test_gauges_without_a_measurement_have_no_sample():
         assert name not in samples, name          # "not measured yet" is not a 0
         assert f"# TYPE {name} gauge" in text      # but the metric is declared
     tel.record_update({"eval/r_mse": None, "eval/s_mse": 0.002, "policy/lag": 1.0, "eval/precision": 0.25,
-                       "loss/mmd": 0.125})
+                       "loss/mmd": 0.125, "loss/corrective_nll": -1.5})
     text = generate_latest(tel.registry).decode()
     assert "mmgail_eval_s_mse 0.002" in text and "mmgail_policy_lag_versions 1.0" in text
     assert "mmgail_eval_precision_ratio 0.25" in text and 'mmgail_loss{term="mmd"} 0.125' in text
+    assert 'mmgail_loss{term="corrective_nll"} -1.5' in text
     assert not any(line.startswith("mmgail_eval_r_mse ") for line in text.splitlines())
 
 

@@ -83,3 +83,45 @@ def test_mmd_term_moves_the_aggregate_posterior_toward_the_prior():
     assert a1 < 0.25 * b1, out                 # moved toward the prior
     assert a1 < 0.4 * a0, out                  # and far more than without the term
     assert sil1 > 0.3, out                     # the modes stay apart
+
+
+def _restoring_angles(learner, arrays, es, offset: float) -> float:
+    """Mean angle (radians, + = toward the centre) of the policy mean's step relative to the
+    tangent, on the large circle (mode 1) at radius r + offset, history along that offset circle,
+    with the code of each mode-1 demonstration's first window (12 points x 32 codes)."""
+    from common.envs import _CIRCLE_PATHS
+    (cx, cy), r, sgn = _CIRCLE_PATHS[1]
+    traj = np.flatnonzero(es.modes == 1)
+    with torch.no_grad():
+        mu, _ = learner.nets.encoder(torch.from_numpy(arrays.window_features(arrays.window_offsets[traj])))
+        R = r + offset
+        th = np.linspace(0, 2 * np.pi, 12, endpoint=False)[:, None] + sgn * 0.02 / R * np.arange(-4, 1)
+        pts = np.stack([cx + R * np.cos(th), cy + R * np.sin(th)], -1)            # (12, 5, 2)
+        obs = torch.as_tensor(np.repeat(pts.reshape(12, 1, -1), len(mu), 1).reshape(-1, 10), dtype=torch.float32)
+        a = learner.nets.policy.mean_action(obs, mu.repeat(12, 1)).numpy().reshape(12, len(mu), 2)
+    last = th[:, -1]
+    tang = sgn * np.stack([-np.sin(last), np.cos(last)], -1)[:, None]
+    inward = -np.stack([np.cos(last), np.sin(last)], -1)[:, None]
+    return float(np.arctan2((a * inward).sum(-1), (a * tang).sum(-1)).mean())
+
+
+def test_corrective_term_teaches_the_policy_to_steer_back_to_the_path():
+    """The demonstrations never leave their circle, so the cVAE term alone leaves the policy
+    without a way back: off the large circle by +-0.02 it steers about as it does on it (or even
+    away). With the corrective term it turns toward the circle from outside and away from the
+    centre from inside (a restoring gain), as the expert does."""
+    es = generate_experts("circle", per_mode=32, seed=3)
+    arrays = build_expert_arrays(es, window=4, history=5)
+    gain = {}
+    for coef in (0.0, 1.0):
+        cfg = TrainConfig(demos_per_mode=32, lr=1e-3, seed=0, corrective_coef=coef, corrective_scale=2.0)
+        learner = Learner(cfg, circle_spec(), arrays)
+        for _ in range(800):
+            st = learner.representation_step()
+        assert ("loss/corrective_nll" in st) == (coef > 0)
+        # inward angle from outside minus inward angle from inside, per unit of offset
+        gain[coef] = (_restoring_angles(learner, arrays, es, 0.02) - _restoring_angles(learner, arrays, es, -0.02)) / 0.04
+    # measured: -1.2 rad per unit of offset without the term, 5.5 with it after these 800 steps
+    # (the expert's: ~50; a full circle run with the defaults ends near 27 on every circle)
+    assert gain[1.0] > 3.0, gain
+    assert gain[1.0] > gain[0.0] + 4.0, gain

@@ -10,8 +10,9 @@ discriminator objective, the reward and the joint terms (``learner/algo/adversar
      logit high for expert samples), values and GAE;
   3. update the discriminator (expert label 1, policy label 0; VAIL's beta dual step);
   4. jointly update policy and encoder: PPO-clip - lambda_H * entropy + the joint terms (cVAE:
-     lambda_1 * (NLL + beta_kl * KL), contrastive: lambda_2 * L_sia); z is recomputed with
-     gradients, so the PPO term trains the encoder too. The value net has its own optimizer.
+     lambda_1 * (NLL + beta_kl * KL), contrastive: lambda_2 * L_sia; mmgail's MMD and corrective
+     terms); z is recomputed with gradients, so the PPO term trains the encoder too. The value
+     net has its own optimizer; with ``average_decay`` the weight average then takes the step in.
 
 It returns a flat dict of namespaced float metrics.
 """
@@ -33,13 +34,14 @@ from common.expert_arrays import ExpertArrays
 from common.models import model_spec
 from common.trajectory import PRIOR_WINDOW, Rollout
 from learner.algo import losses
+from learner.algo.averaging import WeightAverage
 from learner.algo.adversarial import (RewardInputs, make_disc_objective, make_latent, make_reward,
                                       policy_windows)
 from learner.algo.bc import BC_OBJECTIVES
 from learner.algo.fused import Fused
 from learner.algo.networks import Dims, Nets
 from learner.algo.sampler import ExpertSampler
-from learner.algo.terms import StepContext, make_terms
+from learner.algo.terms import StepContext, expert_moves, make_terms
 
 
 def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> Nets:
@@ -183,7 +185,7 @@ class Learner:
             self.latent = make_latent(self.model)
             self.reward = make_reward(self.model, cfg)
         self.disc_objective = make_disc_objective(cfg)
-        self.terms = make_terms(self.model.joint_terms, cfg)
+        self.terms = make_terms(self.model.joint_terms, cfg, spec)
         self._minibatch_loss, self._disc_loss = self.minibatch_loss, self.disc_loss
         self.rng = np.random.default_rng([cfg.seed, 7])
         self.sampler = ExpertSampler(expert, self.rng)
@@ -192,6 +194,11 @@ class Learner:
         self.skipped_steps = 0      # gradient steps refused for a non-finite loss or gradient
         self._S = torch.from_numpy(expert.states)
         self._A = torch.from_numpy(expert.actions)
+        self._moves = self._move_length = None
+        if any(t.name == "corrective" for t in self.terms):
+            self._moves = torch.from_numpy(expert_moves(expert, spec))
+            self._move_length = self._moves.norm(dim=-1).mean()
+        self.average = WeightAverage(self.nets, decay=cfg.average_decay) if cfg.average_decay > 0 else None
 
     def use_fused_steps(self, log=None) -> None:
         """Compile the joint and discriminator steps (on first use; same losses, faster)."""
@@ -231,7 +238,8 @@ class Learner:
         if ppo is not None and self.latent.encodes_windows:
             windows = {"ppo": ppo["windows"], **windows}
         enc = _batched(nets.encoder, windows)
-        ctx = StepContext(nets=nets, expert_states=self._S, expert_actions=self._A,
+        ctx = StepContext(nets=nets, expert_states=self._S, expert_actions=self._A, expert_moves=self._moves,
+                          expert_move_length=self._move_length,
                           policy_windows=None if ppo is None else ppo.get("policy_windows"))
         rows: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         if ppo is not None:
@@ -334,7 +342,7 @@ class Learner:
         skipped_before = self.skipped_steps
         d_stats = self._update_discriminator(b, dz)
         p_stats = self._update_policy_encoder(b, adv.reshape(b.N), returns.reshape(b.N))
-        self.version += 1
+        self._advance_version()
         metrics = {**d_stats, **p_stats}
         metrics.update({
             "disc/vail_beta": self.beta,
@@ -354,6 +362,12 @@ class Learner:
         if b.prior is not None:
             metrics["rollout/prior_coded_share"] = float(b.prior.float().mean())
         return metrics
+
+    def _advance_version(self) -> None:
+        """One update applied: the policy version counts it and the weight average takes it in."""
+        self.version += 1
+        if self.average is not None:
+            self.average.update()
 
     def _minibatches(self, n: int, size: int, epochs: int) -> list[torch.Tensor]:
         """Row indices of every minibatch of ``epochs`` shuffled passes over ``n`` rows."""
@@ -434,7 +448,7 @@ class Learner:
         gnorm = _clip_step(self.opt_bc, self.bc_params, loss, _max_norm(self.cfg))
         if gnorm is None:
             self.skipped_steps += 1
-        self.version += 1
+        self._advance_version()
         stats.update({"loss/bc_nll": float(nll.detach()), "loss/total": float(loss.detach()),
                       "ppo/grad_norm": float("nan") if gnorm is None else gnorm,
                       "learner/skipped_steps": float(gnorm is None), "policy/log_std": float(self.nets.policy.clamped_log_std().mean()
@@ -450,6 +464,7 @@ class Learner:
             "opt_v": self.opt_v.state_dict(),
             "opt_d": self.opt_d.state_dict(),
             **({"opt_bc": self.opt_bc.state_dict()} if self.opt_bc is not None else {}),
+            **({"average": self.average.state_dict()} if self.average is not None else {}),
             "beta": self.beta,
             "version": self.version,
             "numpy_rng": json.dumps(self.rng.bit_generator.state),
@@ -464,6 +479,11 @@ class Learner:
         self.opt_d.load_state_dict(state["opt_d"])
         if self.opt_bc is not None:
             self.opt_bc.load_state_dict(state["opt_bc"])
+        if self.average is not None:
+            if "average" in state:
+                self.average.load_state_dict(state["average"])
+            else:   # a checkpoint written without the average: it starts from the loaded weights
+                self.average = WeightAverage(self.nets, decay=self.cfg.average_decay)
         self.disc_objective.set_beta(float(state["beta"]))
         self.version = int(state["version"])
         self.rng.bit_generator.state = json.loads(state["numpy_rng"])

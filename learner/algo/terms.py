@@ -26,6 +26,8 @@ import numpy as np
 import torch
 
 from common.config import TrainConfig
+from common.envs import KinematicSpec
+from common.expert_arrays import ExpertArrays
 from common.gaussian import mmd2, reparameterize
 from learner.algo import losses
 from learner.algo.networks import Nets
@@ -45,6 +47,8 @@ class StepContext:
     expert_actions: torch.Tensor               # (M, act_dim)
     ppo_z: torch.Tensor | None = None          # codes of the PPO minibatch rows (None without PPO)
     policy_windows: torch.Tensor | None = None  # the policy's own windows of the minibatch rows
+    expert_moves: torch.Tensor | None = None    # (M, dim) where each expert step moved (next - current)
+    expert_move_length: torch.Tensor | None = None  # () the mean length of those moves
 
 
 class JointTerm(Protocol):
@@ -69,7 +73,7 @@ class CvaeTerm:
     name = "cvae"
     needs_rollout = False
 
-    def __init__(self, cfg: TrainConfig) -> None:
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
         self.weight, self.kl_coef = cfg.vae_coef, cfg.kl_coef
         self.windows, self.steps, self.latent = cfg.vae_windows, cfg.vae_steps, cfg.latent_dim
 
@@ -99,7 +103,7 @@ class ContrastiveTerm:
     name = "contrastive"
     needs_rollout = False
 
-    def __init__(self, cfg: TrainConfig) -> None:
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
         self.weight, self.margin, self.pairs = cfg.sia_coef, cfg.sia_margin, cfg.sia_pairs
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
@@ -127,7 +131,7 @@ class PosteriorTerm:
     name = "posterior"
     needs_rollout = True
 
-    def __init__(self, cfg: TrainConfig) -> None:
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
         self.weight = cfg.info_coef
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
@@ -153,7 +157,7 @@ class MmdTerm:
     name = "mmd"
     needs_rollout = False
 
-    def __init__(self, cfg: TrainConfig) -> None:
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
         self.weight, self.windows, self.latent = cfg.mmd_coef, cfg.mmd_windows, cfg.latent_dim
         self.sampled = cfg.mmd_codes == "sampled"
 
@@ -172,14 +176,103 @@ class MmdTerm:
         return self.weight * mmd, {"loss/mmd": mmd.detach()}
 
 
+class CorrectiveTerm:
+    """corrective_coef * NLL of corrective actions at translated expert states.
+
+    Demonstrations of a precise expert stay on their path, so neither the cVAE term nor the
+    discriminator's samples say what to do a little off it; a policy that never learned that
+    drifts to a neighbouring orbit and stays there. This term draws expert steps (``corrective_steps``
+    from the trajectory of each of ``corrective_windows`` windows, z ~ q(z | window) detached: it
+    teaches the policy, not the encoder), translates each state's whole history by an offset
+    delta across the path (N(0, (corrective_scale * mean expert step)^2 I) less its component
+    along the step's move m), and asks for the action that moves the translated agent to the
+    expert's next position: the move m - delta as the spec applies it (``direction``: its unit
+    vector; ``displacement``: clipped to max_action)."""
+
+    name = "corrective"
+    needs_rollout = False
+
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
+        self.weight, self.scale, self.drift = cfg.corrective_coef, cfg.corrective_scale, cfg.corrective_drift
+        self.windows, self.steps, self.latent = cfg.corrective_windows, cfg.corrective_steps, cfg.latent_dim
+        self.dim, self.history = spec.dim, spec.history
+        self.rule, self.max_action = spec.action_rule, spec.max_action
+
+    def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
+        idx, rows = sampler.trajectory_steps(self.windows * steps, self.steps)
+        feats = torch.from_numpy(sampler.x.window_features(idx)).view(steps, self.windows, -1)
+        rows = torch.from_numpy(rows).view(steps, self.windows, self.steps)
+        noise = torch.randn((steps, self.windows, self.latent), generator=gen)
+        offsets = torch.randn((steps, 2, self.windows * self.steps, self.dim), generator=gen)
+        return [{"windows": feats[i], "rows": rows[i], "noise": noise[i], "offsets": offsets[i, 0],
+                 "drift": offsets[i, 1]} for i in range(steps)]
+
+    def _across(self, raw, draw, ctx) -> torch.Tensor:
+        """``raw`` without its component along each row's expert move: an offset along the path
+        would only move the state ahead or behind on it, where no action is wrong."""
+        u = ctx.expert_moves[draw["rows"].reshape(-1)]
+        u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        return raw - (raw * u).sum(-1, keepdim=True) * u
+
+    def offsets(self, draw, ctx) -> torch.Tensor:
+        """(n, dim): how far each translated state's newest point is off the path."""
+        return self._across(draw["offsets"] * (self.scale * ctx.expert_move_length), draw, ctx)
+
+    def history_offsets(self, draw, ctx) -> torch.Tensor:
+        """(n, history * dim): the offset of every point of each state's history, oldest first:
+        the newest point's offset, less ``drift`` per step back (an agent that has been
+        drifting across the path, not only one that runs beside it)."""
+        drift = self._across(draw["drift"] * (self.drift * ctx.expert_move_length), draw, ctx)
+        back = torch.arange(self.history - 1, -1, -1, dtype=drift.dtype).view(1, -1, 1)   # H-1 ... 0
+        return (self.offsets(draw, ctx)[:, None, :] - back * drift[:, None, :]).reshape(drift.shape[0], -1)
+
+    def policy_rows(self, draw, enc, ctx):
+        z = reparameterize(enc[0], enc[1], draw["noise"]).detach()
+        rows = draw["rows"].reshape(-1)
+        shifted = ctx.expert_states[rows] + self.history_offsets(draw, ctx)
+        return shifted, z.repeat_interleave(draw["rows"].shape[1], dim=0)
+
+    def loss(self, draw, enc, means, ctx):
+        policy = ctx.nets.policy
+        target = corrective_actions(ctx.expert_moves[draw["rows"].reshape(-1)] - self.offsets(draw, ctx),
+                                    self.rule, self.max_action)
+        nll = -losses.gaussian_log_prob(policy.act_norm(target), means, policy.clamped_log_std()).mean()
+        return self.weight * nll, {"loss/corrective_nll": nll.detach()}
+
+
+def corrective_actions(moves: torch.Tensor, rule: str, max_action: float) -> torch.Tensor:
+    """The action that makes each move (n, dim) under an action rule: its unit vector for
+    ``direction`` (e_1 for a null move), the move clipped to +-max_action for ``displacement``."""
+    if rule == "displacement":
+        return moves.clamp(-max_action, max_action)
+    norm = moves.norm(dim=-1, keepdim=True)
+    e1 = torch.zeros_like(moves)
+    e1[..., 0] = 1.0
+    return torch.where(norm < 1e-8, e1, moves / norm.clamp_min(1e-8))
+
+
+def expert_moves(arrays: ExpertArrays, spec: KinematicSpec) -> np.ndarray:
+    """(M, dim): for each expert step row, its next position minus its current one (the newest
+    point of the next row's history); the last step of a trajectory, whose next position is not
+    kept, uses the move its action makes without noise (speed * a / |a|, or a clipped)."""
+    d = spec.dim
+    pos = arrays.states[:, -d:].astype(np.float64)
+    moves = np.empty_like(pos)
+    moves[:-1] = pos[1:] - pos[:-1]
+    last = arrays.step_offsets[1:] - 1
+    eff = spec.effective_action(arrays.actions[last])
+    moves[last] = eff * spec.speed if spec.action_rule == "direction" else eff
+    return moves.astype(np.float32)
+
+
 TERMS: dict[str, type] = {"cvae": CvaeTerm, "contrastive": ContrastiveTerm, "posterior": PosteriorTerm,
-                          "mmd": MmdTerm}
+                          "mmd": MmdTerm, "corrective": CorrectiveTerm}
 
 
-def make_terms(names: tuple[str, ...], cfg: TrainConfig) -> tuple[JointTerm, ...]:
+def make_terms(names: tuple[str, ...], cfg: TrainConfig, spec: KinematicSpec) -> tuple[JointTerm, ...]:
     """The model's terms, in its order, without those whose weight is 0."""
     unknown = [n for n in names if n not in TERMS]
     if unknown:
         raise ValueError(f"unknown joint term(s) {unknown}; known: {sorted(TERMS)}")
-    terms = (TERMS[n](cfg) for n in names)
+    terms = (TERMS[n](cfg, spec) for n in names)
     return tuple(t for t in terms if t.weight > 0)

@@ -32,6 +32,7 @@ from learner.eval import figures, scores
 from learner.data.checkpoint import CheckpointError, load_latest
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.data.task import Task, load_task
+from learner.algo.averaging import averaged_state
 from learner.algo.learner import build_nets
 
 MAX_BATCH = 8192  # rollouts stepped together
@@ -45,18 +46,30 @@ class LoadedRun:
     nets: Nets
     checkpoint: Path | None
     iteration: int
+    weights: str = "current"    # "average" when the run's weight average was loaded
 
 
-def load_run(run_dir: str | Path, *, cfg_overrides: dict | None = None) -> LoadedRun:
+WEIGHTS = ("average", "current")
+
+
+def load_run(run_dir: str | Path, *, cfg_overrides: dict | None = None, weights: str = "average") -> LoadedRun:
     """The newest readable checkpoint of a run, with its task and networks. A checkpoint with
     missing or malformed fields, one from another task than the run's ``config.toml``, or one
-    whose expert set cannot be rebuilt any more is refused with a :class:`CheckpointError`."""
+    whose expert set cannot be rebuilt any more is refused with a :class:`CheckpointError`.
+
+    ``weights="average"`` loads the policy and encoder weight average where the run keeps one
+    (``average_decay`` > 0), else the current weights; ``"current"`` always the current ones."""
+    if weights not in WEIGHTS:
+        raise ValueError(f"load_run: weights must be one of {WEIGHTS}, got {weights!r}")
     run_dir = Path(run_dir)
     path, state = load_latest(run_dir)
     try:
         cfg = TrainConfig.from_mapping(state["config"], origin=str(path))
         nets_state, iteration = state["learner"]["nets"], int(state["iteration"])
-    except (KeyError, TypeError, ValueError) as exc:
+        average = state["learner"].get("average") if weights == "average" else None
+        if average is not None:
+            nets_state = averaged_state(nets_state, average)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise CheckpointError(f"{path}: missing or malformed field ({type(exc).__name__}: {exc})") from None
     saved = run_dir / "config.toml"
     if saved.is_file():
@@ -80,7 +93,7 @@ def load_run(run_dir: str | Path, *, cfg_overrides: dict | None = None) -> Loade
     except (RuntimeError, TypeError, KeyError) as exc:
         raise CheckpointError(f"{path}: its networks do not fit its config ({str(exc).splitlines()[0]})") from None
     nets.eval()
-    return LoadedRun(run_dir, cfg, task, nets, path, iteration)
+    return LoadedRun(run_dir, cfg, task, nets, path, iteration, "average" if average is not None else "current")
 
 
 @torch.no_grad()
@@ -244,7 +257,7 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     s_mse = acc_s.mean()
     result: dict = {
         "checkpoint": _rel(run.checkpoint, run.run_dir) if run.checkpoint is not None else None,
-        "iteration": run.iteration, "env": cfg.env,
+        "iteration": run.iteration, "weights": run.weights, "env": cfg.env,
         "heldout_trajectories": n_gt, "samples": K, "deterministic_policy": det,
         "model": cfg.model,
         "r_mse": r_mse, "s_mse": s_mse, "r_mse_x1e3": None if r_mse is None else r_mse * 1e3,

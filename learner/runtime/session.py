@@ -3,6 +3,7 @@ checkpoints, the metrics log and the progress line."""
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import time
@@ -15,6 +16,7 @@ import torch
 from common.atomic import atomic_write_text
 from common.config import TrainConfig
 from common.expert_arrays import ExpertArrays, build_expert_arrays
+from learner.algo.averaging import averaged_state
 from learner.algo.fused import should_compile
 from learner.algo.learner import Learner
 from learner.data.checkpoint import (checkpoint_name, list_checkpoints, load_latest, remove_stray_temp_files,
@@ -165,9 +167,13 @@ class TrainingSession:
         cfg = self.cfg
         if not cfg.eval_every or it % cfg.eval_every:
             return
-        self.learner.nets.eval()
+        nets, weights = self.learner.nets, "current"
+        if self.learner.average is not None:     # evaluate what eval and generate will use
+            nets, weights = copy.deepcopy(nets), "average"
+            nets.load_state_dict(averaged_state(nets.state_dict(), self.learner.average.state_dict()))
+        nets.eval()
         try:
-            res = evaluate_run(LoadedRun(self.run_dir, cfg, self.task, self.learner.nets, None, it),
+            res = evaluate_run(LoadedRun(self.run_dir, cfg, self.task, nets, None, it, weights),
                                trajectories=cfg.eval_quick, samples=cfg.eval_quick, seed=it, log=lambda m: None)
         finally:
             self.learner.nets.train()

@@ -32,7 +32,8 @@ class OptionalGauge(Collector):
     def describe(self):
         yield GaugeMetricFamily(self.name, self.documentation)
 
-LOSS_TERMS = ("ppo", "value", "entropy", "cvae_nll", "cvae_kl", "contrastive", "mmd", "total", "discriminator")
+LOSS_TERMS = ("ppo", "value", "entropy", "cvae_nll", "cvae_kl", "contrastive", "mmd", "corrective_nll", "total",
+              "discriminator")
 
 
 class Telemetry:

@@ -95,7 +95,7 @@ def _open_run(args):
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
         raise UserError(f"{run_dir}: no such run directory")
-    return run_dir, load_run(run_dir)
+    return run_dir, load_run(run_dir, weights=args.weights)
 
 
 def cmd_eval(args) -> int:
@@ -223,6 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("eval", help="evaluate a run: prints JSON, writes figures into the run directory")
     e.add_argument("run_dir")
+    e.add_argument("--weights", choices=("average", "current"), default="average",
+                   help="the run's weight average where it keeps one (average_decay > 0; the default), or the "
+                   "current weights")
     e.add_argument("--trajectories", type=int, help="held-out trajectories (default: the run's eval_trajectories)")
     e.add_argument("--samples", type=int, help="samples per trajectory (default: the run's eval_samples)")
     e.add_argument("--seed", type=int, default=0)
@@ -232,6 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
     g = sub.add_parser("generate", help="generate trajectories: codes drawn from the prior (default), from the "
                        "demonstrations' codes (--from-demos), or given (--z, --interpolate)")
     g.add_argument("run_dir")
+    g.add_argument("--weights", choices=("average", "current"), default="average",
+                   help="the run's weight average where it keeps one (average_decay > 0; the default), or the "
+                   "current weights")
     g.add_argument("--samples", type=int, help="codes to draw (default 8)")
     g.add_argument("--from-demos", action="store_true",
                    help="draw codes from the aggregate posterior of the training demonstrations (q(z | a window of "
