@@ -16,6 +16,7 @@ from common.gaussian import mmd2, reparameterize
 from common.models import MODEL_NAMES, REGISTRY, model_spec
 from learner.algo import losses
 from learner.algo.learner import Learner
+from learner.algo.terms import StepContext
 from learner.data.task import load_task
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -52,7 +53,7 @@ def test_batched_joint_step_equals_separate_passes():
     nets, cfg = learner.nets, learner.cfg
     windows, eps, obs, acts = _ppo_minibatch(learner)
     draws = learner.draw_joint(1)[0]
-    assert set(draws) == {"cvae", "contrastive", "mmd"}
+    assert set(draws) == {"cvae", "contrastive", "mmd", "corrective"}
 
     def surrogate(z, mean):       # any differentiable use of the PPO rows' codes and means
         return (mean * torch.linspace(-1, 1, mean.shape[-1])).sum() + 0.1 * z.pow(2).sum()
@@ -81,12 +82,21 @@ def test_batched_joint_step_equals_separate_passes():
     sia = losses.contrastive_loss(m1, m2, co["y"], cfg.sia_margin)
     mm = draws["mmd"]
     mmd = mmd2(nets.encoder(mm["windows"])[0], mm["prior"])          # mmd_codes = "means"
-    total_sep = cfg.vae_coef * cvae + cfg.sia_coef * sia + cfg.mmd_coef * mmd + surrogate(z_sep, mean_sep)
+    # the corrective term's own encoder and policy passes (its arithmetic: tests/test_corrective.py)
+    term = next(t for t in learner.terms if t.name == "corrective")
+    ctx = StepContext(nets=nets, expert_states=S, expert_actions=A, expert_moves=learner._moves,
+                      expert_move_length=learner._move_length)
+    cr = draws["corrective"]
+    c_enc = nets.encoder(cr["windows"])
+    c_obs, c_z = term.policy_rows(cr, c_enc, ctx)
+    corrective, _ = term.loss(cr, c_enc, nets.policy.normalized_mean(c_obs, c_z), ctx)   # weighted
+    total_sep = (cfg.vae_coef * cvae + cfg.sia_coef * sia + cfg.mmd_coef * mmd + corrective
+                 + surrogate(z_sep, mean_sep))
     nets.zero_grad(set_to_none=True)
     total_sep.backward()
     g_sep = _grads(learner)
 
-    assert set(stats) == {"loss/cvae_nll", "loss/cvae_kl", "loss/contrastive", "loss/mmd"}
+    assert set(stats) == {"loss/cvae_nll", "loss/cvae_kl", "loss/contrastive", "loss/mmd", "loss/corrective_nll"}
     torch.testing.assert_close(total_batched, total_sep, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(z, z_sep, rtol=1e-6, atol=1e-6)
     for k in g_sep:
@@ -96,7 +106,7 @@ def test_batched_joint_step_equals_separate_passes():
 
 def _ppo_only_encoder_grad(model: str) -> float:
     """Gradient norm reaching the window encoder from the PPO surrogate alone (terms off)."""
-    learner = _learner(model, vae_coef=0.0, sia_coef=0.0, info_coef=0.0, mmd_coef=0.0)
+    learner = _learner(model, vae_coef=0.0, sia_coef=0.0, info_coef=0.0, mmd_coef=0.0, corrective_coef=0.0)
     assert learner.terms == ()
     windows, eps, obs, acts = _ppo_minibatch(learner)
     assert learner.draw_joint(1) == [{}]
