@@ -84,8 +84,7 @@ def test_batched_joint_step_equals_separate_passes():
     mmd = mmd2(nets.encoder(mm["windows"])[0], mm["prior"])          # mmd_codes = "means"
     # the corrective term's own encoder and policy passes (its arithmetic: tests/test_corrective.py)
     term = next(t for t in learner.terms if t.name == "corrective")
-    ctx = StepContext(nets=nets, expert_states=S, expert_actions=A, expert_moves=learner._moves,
-                      expert_move_length=learner._move_length)
+    ctx = StepContext(nets=nets, expert_states=S, expert_actions=A)
     cr = draws["corrective"]
     c_enc = nets.encoder(cr["windows"])
     c_obs, c_z = term.policy_rows(cr, c_enc, ctx)

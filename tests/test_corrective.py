@@ -10,7 +10,7 @@ import torch
 from common.config import TrainConfig
 from common.demos import generate_experts
 from common.envs import KinematicSpec, circle_spec
-from common.expert_arrays import build_expert_arrays
+from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.algo.learner import Learner
 from learner.algo.sampler import ExpertSampler
 from learner.algo.terms import CorrectiveTerm, StepContext, corrective_actions, expert_moves
@@ -54,8 +54,7 @@ def test_corrective_loss_against_a_naive_loop():
     draw = term.draw(ExpertSampler(arrays, np.random.default_rng(0)), torch.Generator().manual_seed(0), 2)[1]
     moves = torch.from_numpy(expert_moves(arrays, spec))
     ctx = StepContext(nets=learner.nets, expert_states=torch.from_numpy(arrays.states),
-                      expert_actions=torch.from_numpy(arrays.actions), expert_moves=moves,
-                      expert_move_length=moves.norm(dim=-1).mean())
+                      expert_actions=torch.from_numpy(arrays.actions))
     nets = learner.nets
     with torch.no_grad():
         enc = nets.encoder(draw["windows"])
@@ -106,6 +105,9 @@ def test_displacement_tasks_clip_the_corrective_action():
                          max_steps=10, step_noise=0.0, start_noise=0.0, start_center=(0, 0, 0),
                          low=(-1, -1, -1), high=(1, 1, 1))
     cfg = TrainConfig(corrective_coef=1.0)
-    term = CorrectiveTerm(cfg, spec)
+    states = np.zeros((4, 6), dtype=np.float32)         # two trajectories of 2 steps, history 2, dim 3
+    arrays = ExpertArrays(states=states, actions=np.full((4, 3), 0.01, dtype=np.float32),
+                          step_offsets=np.array([0, 2, 4]), window_offsets=np.array([0, 2, 4]), window=1)
+    term = CorrectiveTerm(cfg, spec, arrays)
     out = corrective_actions(torch.tensor([[0.2, -0.01, -0.3]]), term.rule, term.max_action)
     torch.testing.assert_close(out, torch.tensor([[0.05, -0.01, -0.05]]))

@@ -41,7 +41,7 @@ from learner.algo.bc import BC_OBJECTIVES
 from learner.algo.fused import Fused
 from learner.algo.networks import Dims, Nets
 from learner.algo.sampler import ExpertSampler
-from learner.algo.terms import StepContext, expert_moves, make_terms
+from learner.algo.terms import StepContext, make_terms
 
 
 def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> Nets:
@@ -185,7 +185,7 @@ class Learner:
             self.latent = make_latent(self.model)
             self.reward = make_reward(self.model, cfg)
         self.disc_objective = make_disc_objective(cfg)
-        self.terms = make_terms(self.model.joint_terms, cfg, spec)
+        self.terms = make_terms(self.model.joint_terms, cfg, spec, expert)
         self._minibatch_loss, self._disc_loss = self.minibatch_loss, self.disc_loss
         self.rng = np.random.default_rng([cfg.seed, 7])
         self.sampler = ExpertSampler(expert, self.rng)
@@ -194,10 +194,6 @@ class Learner:
         self.skipped_steps = 0      # gradient steps refused for a non-finite loss or gradient
         self._S = torch.from_numpy(expert.states)
         self._A = torch.from_numpy(expert.actions)
-        self._moves = self._move_length = None
-        if any(t.name == "corrective" for t in self.terms):
-            self._moves = torch.from_numpy(expert_moves(expert, spec))
-            self._move_length = self._moves.norm(dim=-1).mean()
         self.average = WeightAverage(self.nets, decay=cfg.average_decay) if cfg.average_decay > 0 else None
 
     def use_fused_steps(self, log=None) -> None:
@@ -238,8 +234,7 @@ class Learner:
         if ppo is not None and self.latent.encodes_windows:
             windows = {"ppo": ppo["windows"], **windows}
         enc = _batched(nets.encoder, windows)
-        ctx = StepContext(nets=nets, expert_states=self._S, expert_actions=self._A, expert_moves=self._moves,
-                          expert_move_length=self._move_length,
+        ctx = StepContext(nets=nets, expert_states=self._S, expert_actions=self._A,
                           policy_windows=None if ppo is None else ppo.get("policy_windows"))
         rows: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         if ppo is not None:

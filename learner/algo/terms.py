@@ -47,8 +47,6 @@ class StepContext:
     expert_actions: torch.Tensor               # (M, act_dim)
     ppo_z: torch.Tensor | None = None          # codes of the PPO minibatch rows (None without PPO)
     policy_windows: torch.Tensor | None = None  # the policy's own windows of the minibatch rows
-    expert_moves: torch.Tensor | None = None    # (M, dim) where each expert step moved (next - current)
-    expert_move_length: torch.Tensor | None = None  # () the mean length of those moves
 
 
 class JointTerm(Protocol):
@@ -73,7 +71,7 @@ class CvaeTerm:
     name = "cvae"
     needs_rollout = False
 
-    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> None:
         self.weight, self.kl_coef = cfg.vae_coef, cfg.kl_coef
         self.windows, self.steps, self.latent = cfg.vae_windows, cfg.vae_steps, cfg.latent_dim
 
@@ -103,7 +101,7 @@ class ContrastiveTerm:
     name = "contrastive"
     needs_rollout = False
 
-    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> None:
         self.weight, self.margin, self.pairs = cfg.sia_coef, cfg.sia_margin, cfg.sia_pairs
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
@@ -131,7 +129,7 @@ class PosteriorTerm:
     name = "posterior"
     needs_rollout = True
 
-    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> None:
         self.weight = cfg.info_coef
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
@@ -157,7 +155,7 @@ class MmdTerm:
     name = "mmd"
     needs_rollout = False
 
-    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> None:
         self.weight, self.windows, self.latent = cfg.mmd_coef, cfg.mmd_windows, cfg.latent_dim
         self.sampled = cfg.mmd_codes == "sampled"
 
@@ -192,11 +190,13 @@ class CorrectiveTerm:
     name = "corrective"
     needs_rollout = False
 
-    def __init__(self, cfg: TrainConfig, spec: KinematicSpec) -> None:
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> None:
         self.weight, self.scale, self.drift = cfg.corrective_coef, cfg.corrective_scale, cfg.corrective_drift
         self.windows, self.steps, self.latent = cfg.corrective_windows, cfg.corrective_steps, cfg.latent_dim
         self.dim, self.history = spec.dim, spec.history
         self.rule, self.max_action = spec.action_rule, spec.max_action
+        self.moves = torch.from_numpy(expert_moves(expert, spec))     # (M, dim), indexed by expert row
+        self.move_length = self.moves.norm(dim=-1).mean()
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
         idx, rows = sampler.trajectory_steps(self.windows * steps, self.steps)
@@ -210,19 +210,19 @@ class CorrectiveTerm:
     def _across(self, raw, draw, ctx) -> torch.Tensor:
         """``raw`` without its component along each row's expert move: an offset along the path
         would only move the state ahead or behind on it, where no action is wrong."""
-        u = ctx.expert_moves[draw["rows"].reshape(-1)]
+        u = self.moves[draw["rows"].reshape(-1)]
         u = u / u.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         return raw - (raw * u).sum(-1, keepdim=True) * u
 
     def offsets(self, draw, ctx) -> torch.Tensor:
         """(n, dim): how far each translated state's newest point is off the path."""
-        return self._across(draw["offsets"] * (self.scale * ctx.expert_move_length), draw, ctx)
+        return self._across(draw["offsets"] * (self.scale * self.move_length), draw, ctx)
 
     def history_offsets(self, draw, ctx) -> torch.Tensor:
         """(n, history * dim): the offset of every point of each state's history, oldest first:
         the newest point's offset, less ``drift`` per step back (an agent that has been
         drifting across the path, not only one that runs beside it)."""
-        drift = self._across(draw["drift"] * (self.drift * ctx.expert_move_length), draw, ctx)
+        drift = self._across(draw["drift"] * (self.drift * self.move_length), draw, ctx)
         back = torch.arange(self.history - 1, -1, -1, dtype=drift.dtype).view(1, -1, 1)   # H-1 ... 0
         return (self.offsets(draw, ctx)[:, None, :] - back * drift[:, None, :]).reshape(drift.shape[0], -1)
 
@@ -234,7 +234,7 @@ class CorrectiveTerm:
 
     def loss(self, draw, enc, means, ctx):
         policy = ctx.nets.policy
-        target = corrective_actions(ctx.expert_moves[draw["rows"].reshape(-1)] - self.offsets(draw, ctx),
+        target = corrective_actions(self.moves[draw["rows"].reshape(-1)] - self.offsets(draw, ctx),
                                     self.rule, self.max_action)
         nll = -losses.gaussian_log_prob(policy.act_norm(target), means, policy.clamped_log_std()).mean()
         return self.weight * nll, {"loss/corrective_nll": nll.detach()}
@@ -269,10 +269,11 @@ TERMS: dict[str, type] = {"cvae": CvaeTerm, "contrastive": ContrastiveTerm, "pos
                           "mmd": MmdTerm, "corrective": CorrectiveTerm}
 
 
-def make_terms(names: tuple[str, ...], cfg: TrainConfig, spec: KinematicSpec) -> tuple[JointTerm, ...]:
+def make_terms(names: tuple[str, ...], cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays
+               ) -> tuple[JointTerm, ...]:
     """The model's terms, in its order, without those whose weight is 0."""
     unknown = [n for n in names if n not in TERMS]
     if unknown:
         raise ValueError(f"unknown joint term(s) {unknown}; known: {sorted(TERMS)}")
-    terms = (TERMS[n](cfg, spec) for n in names)
+    terms = (TERMS[n](cfg, spec, expert) for n in names)
     return tuple(t for t in terms if t.weight > 0)
