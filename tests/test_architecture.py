@@ -4,6 +4,7 @@ joint step, gradients of the PPO term into the encoder, and the direction of imp
 from __future__ import annotations
 
 import ast
+import copy
 from pathlib import Path
 
 import numpy as np
@@ -307,6 +308,59 @@ def test_grouped_clip_equals_clip_grad_norm_per_group():
         for p, q in zip(g, r):
             torch.testing.assert_close(p.grad, q.grad)
     assert float(got[0]) > 0.5     # it did have to clip
+
+
+def _adam_pair(lr=1e-3, **kw):
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(6, 8), torch.nn.ReLU(), torch.nn.Linear(8, 3))
+    twin = copy.deepcopy(net)
+    return (net, torch.optim.Adam(net.parameters(), lr=lr, fused=True, **kw),
+            twin, torch.optim.Adam(twin.parameters(), lr=lr, fused=True, **kw))
+
+
+def test_direct_adam_step_is_bitwise_adams_step():
+    """adam_step (the fused kernel called directly) against opt.step() on a twin: same weights
+    and same optimizer state to the bit over steps with a changing lr (the anneal sets it), and
+    the checkpointed state loads into either."""
+    from learner.algo.adam import adam_step, clear_grads
+    net, opt, twin, ref = _adam_pair(betas=(0.8, 0.95), eps=1e-6, weight_decay=0.01)
+    start = [p.detach().clone() for p in net.parameters()]
+    calls, step = [], opt.step
+    opt.step = lambda *a, **k: (calls.append(1), step(*a, **k))[1]    # noqa: E731
+    for i in range(6):
+        for p, q in zip(net.parameters(), twin.parameters()):
+            p.grad = torch.randn_like(p) * (i + 1)
+            q.grad = p.grad.clone()
+        for o in (opt, ref):
+            o.param_groups[0]["lr"] = 1e-3 * (1 - i / 6)
+        adam_step(opt)
+        ref.step()
+        for p, q in zip(net.parameters(), twin.parameters()):
+            assert torch.equal(p, q), f"step {i}"
+        for sp, sq in zip(opt.state.values(), ref.state.values()):
+            assert all(torch.equal(sp[k], sq[k]) for k in ("exp_avg", "exp_avg_sq", "step"))
+    assert all(not torch.equal(p, s) for p, s in zip(net.parameters(), start))   # it did step
+    assert float(next(iter(opt.state.values()))["step"]) == 6
+    assert len(calls) == 1       # only the first step (which creates the state) went through step()
+    del opt.step
+    clear_grads(list(net.parameters()))
+    assert all(p.grad is None for p in net.parameters())
+    ref.load_state_dict(opt.state_dict())          # same state layout as step()'s
+
+
+def test_direct_adam_step_falls_back_to_step_where_it_does_not_apply():
+    """amsgrad, a parameter without a gradient: opt.step() itself (same result as a twin's)."""
+    from learner.algo.adam import adam_step
+    for kw, drop in (({"amsgrad": True}, False), ({}, True)):
+        net, opt, twin, ref = _adam_pair(**kw)
+        for _ in range(3):
+            for j, (p, q) in enumerate(zip(net.parameters(), twin.parameters())):
+                p.grad = None if drop and j == 0 else torch.randn_like(p)
+                q.grad = None if p.grad is None else p.grad.clone()
+            adam_step(opt)
+            ref.step()
+        for p, q in zip(net.parameters(), twin.parameters()):
+            assert torch.equal(p, q)
 
 
 def test_an_update_on_absurd_data_skips_its_steps_and_keeps_the_weights_finite():

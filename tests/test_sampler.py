@@ -34,6 +34,21 @@ def test_window_numbering_and_features():
         x.window_features(np.array([12]))
 
 
+def test_sampler_window_features_equal_the_arrays():
+    """The learner's gather (joined copy, first-row table) gives the arrays' features exactly,
+    for every window of a ragged set, repeated and shuffled indices included, and the same error."""
+    x = build_expert_arrays(_toy_set((7, 5, 9, 4)), window=3, history=2)
+    s = ExpertSampler(x, np.random.default_rng(0))
+    idx = np.concatenate([np.arange(x.num_windows), np.random.default_rng(1).integers(0, x.num_windows, 50)])
+    got = s.window_features(idx)
+    assert got.dtype == np.float32 and got.shape == (len(idx), x.window_dim)
+    np.testing.assert_array_equal(got, x.window_features(idx))
+    assert s.window_features(np.array([], dtype=np.int64)).shape == (0, x.window_dim)
+    for bad in ([x.num_windows], [-1]):
+        with pytest.raises(IndexError):
+            s.window_features(np.array(bad))
+
+
 def test_too_short_trajectory_is_an_error():
     es = _toy_set(lengths=(7, 3))
     with pytest.raises(ValueError, match="trajectory 1"):

@@ -34,6 +34,7 @@ from common.expert_arrays import ExpertArrays
 from common.models import model_spec
 from common.trajectory import PRIOR_WINDOW, Rollout
 from learner.algo import losses
+from learner.algo.adam import adam_step, clear_grads
 from learner.algo.averaging import WeightAverage
 from learner.algo.adversarial import (RewardInputs, make_disc_objective, make_latent, make_reward,
                                       policy_windows)
@@ -90,13 +91,13 @@ def _clip_step(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], los
     """backward, clip, step; returns the gradient norm, or None when the loss or the gradient is
     not finite: then the step is skipped (every optimizer step of the learner goes through here
     or through the same check in the joint step)."""
-    opt.zero_grad(set_to_none=True)
+    clear_grads(params)
     loss.backward()
     norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
     if not _finite(loss, norm):
-        opt.zero_grad(set_to_none=True)
+        clear_grads(params)
         return None
-    opt.step()
+    adam_step(opt)
     return float(norm)
 
 
@@ -206,7 +207,7 @@ class Learner:
         return self.disc_objective.beta_value
 
     def _windows(self, idx: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(self.expert.window_features(idx))
+        return torch.from_numpy(self.sampler.window_features(idx))
 
     def actor_weights(self) -> dict[str, np.ndarray]:
         return self.nets.actor_weights()
@@ -421,15 +422,14 @@ class Learner:
             for start in range(0, n, size):
                 batch = {k: v[start:start + size] for k, v in shuffled.items()}
                 total, st = self._minibatch_loss(next(draws), batch)
-                self.opt_pe.zero_grad(set_to_none=True)
-                self.opt_v.zero_grad(set_to_none=True)
+                clear_grads(self.pe_params, self.v_params)
                 total.backward()
                 gnorm, vnorm = _clip_grads((self.pe_params, self.v_params), max_norm)
                 if not _finite(total, gnorm, vnorm):     # never step on NaN/inf: skip and count
                     self.skipped_steps += 1
                     continue
-                self.opt_pe.step()
-                self.opt_v.step()
+                adam_step(self.opt_pe)
+                adam_step(self.opt_v)
                 stats.append({**st, "ppo/grad_norm": gnorm})
         return _mean_stats(stats)
 

@@ -16,6 +16,24 @@ class ExpertSampler:
         self.rng = rng
         self._lengths = np.diff(arrays.step_offsets)
         self._nwin = np.diff(arrays.window_offsets)
+        self._joined: np.ndarray | None = None     # see window_features
+
+    def window_features(self, idx: np.ndarray) -> np.ndarray:
+        """:meth:`ExpertArrays.window_features` (the same array), made for the learner's bulk
+        draws (~20,000 windows an update): one gather from a joined (s, a) copy of the expert
+        steps by a table of each window's first row, built on first use (for circle ~45 MB, on
+        the learner only; actors keep the plain method)."""
+        if self._joined is None:
+            x = self.x
+            self._joined = np.concatenate([x.states, x.actions], axis=1)
+            dtype = np.int32 if len(x.states) < 2**31 - x.window else np.int64
+            self._first_row = x.window_rows(np.arange(x.num_windows)).astype(dtype)
+            self._steps = np.arange(x.window, dtype=dtype)
+        idx = np.asarray(idx, dtype=np.int64)
+        if idx.size and (idx.min() < 0 or idx.max() >= self.x.num_windows):
+            raise IndexError(f"window index out of range [0, {self.x.num_windows})")
+        rows = self._first_row[idx][:, None] + self._steps[None, :]
+        return self._joined[rows].reshape(len(idx), self.x.window_dim)
 
     def windows(self, n: int) -> np.ndarray:
         """n window indices, uniform over all windows."""

@@ -77,7 +77,7 @@ class CvaeTerm:
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
         idx, rows = sampler.trajectory_steps(self.windows * steps, self.steps)
-        feats = torch.from_numpy(sampler.x.window_features(idx)).view(steps, self.windows, -1)
+        feats = torch.from_numpy(sampler.window_features(idx)).view(steps, self.windows, -1)
         rows = torch.from_numpy(rows).view(steps, self.windows, self.steps)
         noise = torch.randn((steps, self.windows, self.latent), generator=gen)
         return [{"windows": feats[i], "rows": rows[i], "noise": noise[i]} for i in range(steps)]
@@ -106,7 +106,7 @@ class ContrastiveTerm:
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
         i1, i2, y = sampler.pairs_batch(steps, self.pairs)
-        feats = torch.from_numpy(sampler.x.window_features(np.concatenate([i1, i2], axis=1).reshape(-1)))
+        feats = torch.from_numpy(sampler.window_features(np.concatenate([i1, i2], axis=1).reshape(-1)))
         feats = feats.view(steps, 2 * self.pairs, -1)
         y = torch.from_numpy(y)
         return [{"windows": feats[i], "y": y[i]} for i in range(steps)]
@@ -160,7 +160,7 @@ class MmdTerm:
         self.sampled = cfg.mmd_codes == "sampled"
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
-        feats = torch.from_numpy(sampler.x.window_features(sampler.windows(self.windows * steps)))
+        feats = torch.from_numpy(sampler.window_features(sampler.windows(self.windows * steps)))
         feats = feats.view(steps, self.windows, -1)
         noise = torch.randn((steps, 2, self.windows, self.latent), generator=gen)
         return [{"windows": feats[i], "noise": noise[i, 0], "prior": noise[i, 1]} for i in range(steps)]
@@ -200,7 +200,7 @@ class CorrectiveTerm:
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
         idx, rows = sampler.trajectory_steps(self.windows * steps, self.steps)
-        feats = torch.from_numpy(sampler.x.window_features(idx)).view(steps, self.windows, -1)
+        feats = torch.from_numpy(sampler.window_features(idx)).view(steps, self.windows, -1)
         rows = torch.from_numpy(rows).view(steps, self.windows, self.steps)
         noise = torch.randn((steps, self.windows, self.latent), generator=gen)
         offsets = torch.randn((steps, 2, self.windows * self.steps, self.dim), generator=gen)
