@@ -270,7 +270,9 @@ class TrainConfig:
     # --- building ---------------------------------------------------------------------------
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, origin: str = "config") -> "TrainConfig":
-        """Build from a flat mapping (TOML tables are flattened: ``[ppo] clip = 0.1`` is ``clip``)."""
+        """Build from a flat mapping (TOML tables are flattened: ``[ppo] clip = 0.1`` is ``clip``).
+        A key the mapping leaves out takes its task's default (:data:`TASK_DEFAULTS`), if the
+        task has one, else the field's."""
         flat = _flatten(data, origin)
         known = {f.name: f for f in fields(cls)}
         unknown = sorted(set(flat) - set(known))
@@ -278,6 +280,8 @@ class TrainConfig:
             raise ConfigError(f"{origin}: unknown key(s) {', '.join(repr(k) for k in unknown)}; "
                               f"known keys: {', '.join(sorted(known))}")
         values = {k: _coerce(known[k], v, origin) for k, v in flat.items()}
+        task = values.get("env", known["env"].default)
+        values = {**TASK_DEFAULTS.get(task, {}), **values}
         return cls(**values)
 
     @classmethod
@@ -325,6 +329,19 @@ class TrainConfig:
         return self.actors * self.envs_per_actor * self.horizon
 
 
+TASK_DEFAULTS: dict[str, dict[str, Any]] = {
+    # The corrective term is what holds circle's large orbit (3 seeds: S-MSE 0.049 with it); on
+    # traffic it buys nothing (precision >= 0.99 and every mode >= 26 % either way) and costs
+    # R-MSE: 0.0060-0.0069 with it, 0.0050-0.0051 without (x1e-3; the README's quality results).
+    "traffic": {"corrective_coef": 0.0},
+}
+"""Defaults that differ by built-in task, keyed by ``env``; applied by :meth:`TrainConfig.load` and
+:meth:`TrainConfig.from_mapping` (every entry point) to keys the user does not give. A run's
+``config.toml`` records the resolved values, so a resumed run keeps them. A task not listed (and
+a user's .npz file) takes the field defaults. Direct construction, ``TrainConfig(...)``, is the
+plain dataclass and applies none of them."""
+
+
 def keys_by_area() -> dict[str, tuple[str, ...]]:
     """Every config key under its area, areas in the order of :data:`AREAS`, keys in field order."""
     grouped: dict[str, list[str]] = {area: [] for area in AREAS}
@@ -341,7 +358,8 @@ def describe_keys() -> str:
         lines = [f"[{area}] {AREA_TITLES[area]}"]
         for name in names:
             f = by_name[name]
-            lines.append(f"  {f.name} = {f.default!r}\n      {f.metadata['doc']}")
+            per_task = "".join(f"; {task}: {d[name]!r}" for task, d in TASK_DEFAULTS.items() if name in d)
+            lines.append(f"  {f.name} = {f.default!r}{per_task}\n      {f.metadata['doc']}")
         blocks.append("\n".join(lines))
     return "\n\n".join(blocks)
 

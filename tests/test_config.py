@@ -375,3 +375,28 @@ def test_the_paper_preset_switches_off_exactly_what_mmgail_adds():
     differ = {k for k, v in paper.to_dict().items() if default.to_dict()[k] != v}
     assert differ == {"mmd_coef", "disc_lr", "corrective_coef"}
     assert paper.mmd_coef == 0.0 and paper.disc_lr == paper.lr == 1e-4 and paper.corrective_coef == 0.0
+
+
+def test_task_defaults_apply_to_keys_the_user_leaves_out(tmp_path):
+    """traffic's corrective term is off unless asked for; circle (and a user's file) keep the
+    field default; an explicit value (--set, a file, a saved config) always wins."""
+    from common.config import TASK_DEFAULTS
+    assert TASK_DEFAULTS["traffic"] == {"corrective_coef": 0.0}
+    assert TrainConfig().corrective_coef == 0.2
+    assert TrainConfig.load(env="traffic").corrective_coef == 0.0
+    assert TrainConfig.load(env="circle").corrective_coef == 0.2
+    assert TrainConfig.load(env="my_demos.npz").corrective_coef == 0.2
+    assert TrainConfig.load(None, ["env=traffic"]).corrective_coef == 0.0
+    assert TrainConfig.load(env="traffic", overrides=["corrective_coef=0.2"]).corrective_coef == 0.2
+    f = tmp_path / "t.toml"
+    f.write_text('env = "traffic"\ncorrective_coef = 0.5\n')
+    assert TrainConfig.load(f).corrective_coef == 0.5
+    # a run's resolved config.toml reloads to itself (resume keeps what the run started with)
+    for cfg in (TrainConfig.load(env="traffic"), TrainConfig.load(env="traffic", overrides=["corrective_coef=0.3"])):
+        p = tmp_path / "config.toml"
+        p.write_text(cfg.to_toml())
+        assert TrainConfig.load(p) == cfg
+    # every task default names a real key with a value its checks accept
+    for task, d in TASK_DEFAULTS.items():
+        TrainConfig.from_mapping({"env": task, **d})
+    assert "corrective_coef = 0.2; traffic: 0.0" in describe_keys()
