@@ -400,3 +400,21 @@ def test_non_finite_weights_are_never_checkpointed(tmp_path):
     s.finish(2)                               # the final checkpoint is refused too, with a message
     assert list_checkpoints(tmp_path / "run") == [good]
     assert any("non-finite" in m for m in said)
+
+
+def test_mean_stats_and_finite_check_against_naive_values():
+    """Per-key means over the steps that have the key (tensors and floats alike, in float64), and
+    the finiteness check of losses and norms."""
+    from learner.algo.learner import _finite, _mean_stats
+    steps = [{"a": torch.tensor(1.0), "b": torch.tensor(0.1)},
+             {"a": torch.tensor(2.5), "c": 4.0},
+             {"a": torch.tensor([3.0]), "b": torch.tensor(0.2, dtype=torch.float64), "c": 1}]
+    got = _mean_stats(steps)
+    assert list(got) == ["a", "b", "c"]
+    assert got["a"] == pytest.approx((1.0 + 2.5 + 3.0) / 3, abs=1e-12)
+    assert got["b"] == pytest.approx((float(torch.tensor(0.1)) + 0.2) / 2, abs=1e-12)
+    assert got["c"] == pytest.approx(2.5, abs=1e-12)
+    assert _mean_stats([]) == {}
+    assert _finite(torch.tensor(1.0), torch.tensor(-3e38))
+    for bad in (float("nan"), float("inf"), -float("inf")):
+        assert not _finite(torch.tensor(1.0), torch.tensor(bad))

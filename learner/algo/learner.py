@@ -20,6 +20,7 @@ It returns a flat dict of namespaced float metrics.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -82,8 +83,8 @@ def _clip_grads(groups: Sequence[list[torch.nn.Parameter]], max_norm: float) -> 
 
 
 def _finite(*xs: torch.Tensor) -> bool:
-    """Whether every given loss / gradient norm is finite (one host sync for all)."""
-    return bool(torch.isfinite(torch.stack([x.detach().reshape(()).float() for x in xs])).all())
+    """Whether every given loss / gradient norm (one-element tensors) is finite."""
+    return all(math.isfinite(x.item()) for x in xs)
 
 
 def _clip_step(opt: torch.optim.Optimizer, params: list[torch.nn.Parameter], loss: torch.Tensor,
@@ -158,8 +159,14 @@ def _mean_stats(steps: list[dict[str, torch.Tensor]]) -> dict[str, float]:
     keys = list(dict.fromkeys(k for st in steps for k in st))
     if not keys:
         return {}
-    means = torch.stack([torch.stack([torch.as_tensor(st[k], dtype=torch.float64) for st in steps if k in st]).mean()
-                         for k in keys])
+
+    def column(k: str) -> torch.Tensor:
+        vals = [st[k] for st in steps if k in st]
+        if all(isinstance(v, torch.Tensor) for v in vals):
+            return torch.stack([v.reshape(()) for v in vals]).to(torch.float64)
+        return torch.tensor([float(v) for v in vals], dtype=torch.float64)
+
+    means = torch.stack([column(k).mean() for k in keys])
     return dict(zip(keys, means.tolist()))
 
 
