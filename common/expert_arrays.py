@@ -74,11 +74,16 @@ class ExpertArrays:
         act = np.where(mask, self.actions[rows], 0.0).astype(np.float32)
         return obs, act, lens
 
-    def window_features(self, idx: np.ndarray) -> np.ndarray:
-        """(n, window*(obs_dim+act_dim)) float32, steps in time order, each step [s, a]."""
+    def checked_window_index(self, idx: np.ndarray) -> np.ndarray:
+        """``idx`` as int64, or IndexError if any window index is outside [0, num_windows)."""
         idx = np.asarray(idx, dtype=np.int64)
         if idx.size and (idx.min() < 0 or idx.max() >= self.num_windows):
             raise IndexError(f"window index out of range [0, {self.num_windows})")
+        return idx
+
+    def window_features(self, idx: np.ndarray) -> np.ndarray:
+        """(n, window*(obs_dim+act_dim)) float32, steps in time order, each step [s, a]."""
+        idx = self.checked_window_index(idx)
         rows = self.window_rows(idx)[:, None] + np.arange(self.window)[None, :]
         feats = np.concatenate([self.states[rows], self.actions[rows]], axis=-1)
         return feats.reshape(len(idx), -1)

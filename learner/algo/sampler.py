@@ -29,9 +29,7 @@ class ExpertSampler:
             dtype = np.int32 if len(x.states) < 2**31 - x.window else np.int64
             self._first_row = x.window_rows(np.arange(x.num_windows)).astype(dtype)
             self._steps = np.arange(x.window, dtype=dtype)
-        idx = np.asarray(idx, dtype=np.int64)
-        if idx.size and (idx.min() < 0 or idx.max() >= self.x.num_windows):
-            raise IndexError(f"window index out of range [0, {self.x.num_windows})")
+        idx = self.x.checked_window_index(idx)
         rows = self._first_row[idx][:, None] + self._steps[None, :]
         return self._joined[rows].reshape(len(idx), self.x.window_dim)
 
