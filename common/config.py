@@ -332,7 +332,8 @@ class TrainConfig:
 TASK_DEFAULTS: dict[str, dict[str, Any]] = {
     # The corrective term is what holds circle's large orbit (3 seeds: S-MSE 0.049 with it); on
     # traffic it buys nothing (precision >= 0.99 and every mode >= 25 % either way) and costs
-    # R-MSE: 0.0060-0.0069 with it, 0.0050-0.0051 without (x1e-3; the README's quality results).
+    # R-MSE: 0.0060-0.0069 with it, 0.0050-0.0051 without on the same 3 seeds (0.0049-0.0051 over six;
+    # x1e-3; the README's quality results).
     "traffic": {"corrective_coef": 0.0},
 }
 """Defaults that differ by built-in task, keyed by ``env``; applied by :meth:`TrainConfig.load` and
