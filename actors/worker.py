@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.envs import KinematicSpec, KinematicVecEnv
+from common.envs import KinematicSpec
 from common.gaussian import reparameterize
 from common.numpy_policy import NumpyActorModel
 from common.trajectory import PRIOR_WINDOW, Rollout
@@ -30,7 +30,7 @@ class RolloutWorker:
         self.num_envs, self.latent_dim, self.actor_index = num_envs, latent_dim, actor_index
         self.seed = seed
         self.rng = np.random.default_rng([seed, actor_index])
-        self.env = KinematicVecEnv(spec, num_envs, self.rng)
+        self.env = spec.make_vec_env(num_envs, self.rng)
         self.model: NumpyActorModel | None = None
         self.version = -1
         self._obs: np.ndarray | None = None

@@ -22,6 +22,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from common.models import DEFAULT_MODEL, MODEL_NAMES, describe_models, model_spec
+from common.tasks import REGISTRY as TASKS
+from common.tasks import DEFAULT_TASK, describe_tasks, task_defaults, task_entry
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -33,12 +35,12 @@ class ConfigError(ValueError):
     """A configuration key or value a user gave is not acceptable."""
 
 
-AREAS: tuple[str, ...] = ("data", "motion", "model", "algorithm", "runtime", "evaluation")
+AREAS: tuple[str, ...] = ("data", "pose", "model", "algorithm", "runtime", "evaluation")
 """The areas config keys are grouped by in ``--help``, in the order they are listed."""
 
 AREA_TITLES: dict[str, str] = {
     "data": "task, expert demonstrations and the held-out set",
-    "motion": "pose data and the pose VAE manifold of the motion task (env = 'motion')",
+    "pose": "pose data and the pose VAE manifold of the motion task (env = 'motion')",
     "model": "which model is trained, and the keys only some models read",
     "algorithm": "seed, run length, rollout sizes, networks, PPO, cVAE/contrastive terms, discriminator",
     "runtime": "how a run is executed: Ray or inline, streaming, metrics, actors, checkpoints, logging",
@@ -57,8 +59,7 @@ def _f(default: Any, doc: str, *, area: str, lo: float | None = None, hi: float 
 @dataclass(frozen=True)
 class TrainConfig:
     # --- data and environment -------------------------------------------------------------
-    env: str = _f("circle", "Task: 'circle', 'traffic', 'motion', or a path to a demonstrations .npz file.",
-                  area="data")
+    env: str = _f(DEFAULT_TASK, "Task: " + describe_tasks() + ".", area="data")
     demos_per_mode: int = _f(1024, "Expert demonstrations generated per mode (built-in tasks).", lo=1, hi=1000000, area="data")
     demo_seed: int = _f(0, "Seed of the generated training expert set (built-in tasks).", lo=0, area="data")
     heldout_seed: int = _f(1_000_003, "Seed of the generated held-out expert set used only by evaluation.",
@@ -66,30 +67,30 @@ class TrainConfig:
     heldout_fraction: float = _f(
         0.1, "Share of a user's .npz trajectories kept out of training for evaluation.", lo=0.0, hi=0.5, area="data")
     max_steps: int = _f(0, "Episode length cap for a user's demos; 0 = longest demonstration.", lo=0, hi=1000000, area="data")
-    # --- motion task (env = 'motion') -----------------------------------------------------
+    # --- pose data of the motion task ---------------------------------------------------------
     motion_source: str = _f("procedural", "Pose data of the motion task: 'procedural' (built-in walk/run "
-                            "generator), an AMASS .npz or BVH file, or a directory of them.", area="motion")
+                            "generator), an AMASS .npz or BVH file, or a directory of them.", area="pose")
     motion_clips_per_mode: int = _f(300, "Procedural clips generated per gait (walk, run); the paper used 3,974 "
-                                    "real clips per mode.", lo=1, hi=1000000, area="motion")
-    motion_clip_frames: int = _f(128, "Frames of each procedural clip.", lo=8, hi=1000000, area="motion")
+                                    "real clips per mode.", lo=1, hi=1000000, area="pose")
+    motion_clip_frames: int = _f(128, "Frames of each procedural clip.", lo=8, hi=1000000, area="pose")
     motion_fps: float = _f(30.0, "Frame rate the motion data is resampled to (and BVH output uses).",
-                           lo=1.0, hi=1000.0, area="motion")
+                           lo=1.0, hi=1000.0, area="pose")
     motion_segment: int = _f(256, "Longest expert trajectory (frames); longer clips are cut into segments.",
-                             lo=8, hi=1000000, area="motion")
+                             lo=8, hi=1000000, area="pose")
     motion_manifold: bool = _f(True, "Imitate on the learned motion manifold; false = directly on the 63-dim "
-                               "poses (the paper's 'w/o manifold' ablation).", area="motion")
+                               "poses (the paper's 'w/o manifold' ablation).", area="pose")
     motion_margin: float = _f(0.1, "Valid region of the manifold: the box of the encoded training frames widened "
                               "by this share of its range on each side; leaving it ends an episode.",
-                              lo=0.0, hi=10.0, lo_open=True, area="motion")
+                              lo=0.0, hi=10.0, lo_open=True, area="pose")
     manifold_dim: int = _f(8, "Dimension of the motion manifold (the pose VAE's latent space).",
-                           lo=1, hi=62, area="motion")
+                           lo=1, hi=62, area="pose")
     manifold_hidden: int = _f(256, "Hidden units of the pose VAE's 2-layer encoder and decoder.",
-                              lo=8, hi=4096, area="motion")
-    manifold_epochs: int = _f(32, "Training epochs of the pose VAE over all frames.", lo=1, area="motion")
-    manifold_batch: int = _f(256, "Minibatch of the pose VAE.", lo=1, area="motion")
-    manifold_lr: float = _f(1e-3, "Adam learning rate of the pose VAE.", lo=0.0, lo_open=True, area="motion")
+                              lo=8, hi=4096, area="pose")
+    manifold_epochs: int = _f(32, "Training epochs of the pose VAE over all frames.", lo=1, area="pose")
+    manifold_batch: int = _f(256, "Minibatch of the pose VAE.", lo=1, area="pose")
+    manifold_lr: float = _f(1e-3, "Adam learning rate of the pose VAE.", lo=0.0, lo_open=True, area="pose")
     manifold_kl: float = _f(0.01, "Weight of the pose VAE's KL term (reconstruction is the standardized squared "
-                            "error summed over the 63 dims).", lo=0.0, area="motion")
+                            "error summed over the 63 dims).", lo=0.0, area="pose")
     # --- model --------------------------------------------------------------------------
     model: str = _f(DEFAULT_MODEL, "Model: " + describe_models() + ".", choices=MODEL_NAMES, area="model")
     info_coef: float = _f(0.1, "infogail: weight of log q(z | window) added to the discriminator reward.",
@@ -271,8 +272,8 @@ class TrainConfig:
     @classmethod
     def from_mapping(cls, data: Mapping[str, Any], *, origin: str = "config") -> "TrainConfig":
         """Build from a flat mapping (TOML tables are flattened: ``[ppo] clip = 0.1`` is ``clip``).
-        A key the mapping leaves out takes its task's default (:data:`TASK_DEFAULTS`), if the
-        task has one, else the field's."""
+        A key the mapping leaves out takes its task's default (the task registry's ``defaults``,
+        ``common/tasks.py``), if the task has one, else the field's."""
         flat = _flatten(data, origin)
         known = {f.name: f for f in fields(cls)}
         unknown = sorted(set(flat) - set(known))
@@ -281,7 +282,7 @@ class TrainConfig:
                               f"known keys: {', '.join(sorted(known))}")
         values = {k: _coerce(known[k], v, origin) for k, v in flat.items()}
         task = values.get("env", known["env"].default)
-        values = {**TASK_DEFAULTS.get(task, {}), **values}
+        values = {**task_defaults(task), **values}
         return cls(**values)
 
     @classmethod
@@ -329,20 +330,6 @@ class TrainConfig:
         return self.actors * self.envs_per_actor * self.horizon
 
 
-TASK_DEFAULTS: dict[str, dict[str, Any]] = {
-    # The corrective term is what holds circle's large orbit (3 seeds: S-MSE 0.049 with it); on
-    # traffic it buys nothing (precision >= 0.99 and every mode >= 25 % either way) and costs
-    # R-MSE: 0.0060-0.0069 with it, 0.0050-0.0051 without on the same 3 seeds (0.0049-0.0051 over six;
-    # x1e-3; the README's quality results).
-    "traffic": {"corrective_coef": 0.0},
-}
-"""Defaults that differ by built-in task, keyed by ``env``; applied by :meth:`TrainConfig.load` and
-:meth:`TrainConfig.from_mapping` (every entry point) to keys the user does not give. A run's
-``config.toml`` records the resolved values, so a resumed run keeps them. A task not listed (and
-a user's .npz file) takes the field defaults. Direct construction, ``TrainConfig(...)``, is the
-plain dataclass and applies none of them."""
-
-
 def keys_by_area() -> dict[str, tuple[str, ...]]:
     """Every config key under its area, areas in the order of :data:`AREAS`, keys in field order."""
     grouped: dict[str, list[str]] = {area: [] for area in AREAS}
@@ -359,7 +346,8 @@ def describe_keys() -> str:
         lines = [f"[{area}] {AREA_TITLES[area]}"]
         for name in names:
             f = by_name[name]
-            per_task = "".join(f"; {task}: {d[name]!r}" for task, d in TASK_DEFAULTS.items() if name in d)
+            per_task = "".join(f"; {t.usage}: {dict(t.defaults)[name]!r}" for t in TASKS.values()
+                               if name in dict(t.defaults))
             lines.append(f"  {f.name} = {f.default!r}{per_task}\n      {f.metadata['doc']}")
         blocks.append("\n".join(lines))
     return "\n\n".join(blocks)
@@ -446,8 +434,11 @@ def _check_value(f: dataclasses.Field, v: Any) -> None:
             raise ConfigError(f"{f.name}={v!r} out of range: must be {rng}")
         if hi is not None and v > hi:
             raise ConfigError(f"{f.name}={v!r} out of range: must be <= {hi}")
-    if f.name == "env" and not v:
-        raise ConfigError("env must not be empty")
+    if f.name == "env":
+        try:
+            task_entry(v)
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
 
 
 def _toml_value(v: Any) -> str:

@@ -1,8 +1,10 @@
-"""Expert demonstration sets: generation, validation and ``.npz`` files.
+"""Expert demonstration sets: validation and ``.npz`` files of point trajectories.
 
 An expert set is a list of ragged trajectories of points in R^d.  Trajectory i has L_i points
 p_0 .. p_{L_i-1} and L_i - 1 actions; when no actions are stored the action at t is the
-displacement p_{t+1} - p_t.
+displacement p_{t+1} - p_t. A set recorded in an environment whose state is not a position
+history (a Gymnasium task) also holds each trajectory's L_i observations; its states are those
+observations, its actions are required and may have another dimension than the positions.
 
 File format (``.npz``, read with ``numpy.load(path, allow_pickle=False)``)
 --------------------------------------------------------------------------
@@ -16,7 +18,7 @@ File format (``.npz``, read with ``numpy.load(path, allow_pickle=False)``)
                 concatenated in the same order as the positions.
 ``modes``       optional integer array (N,): a mode label per trajectory (evaluation only).
 ``mode_names``  optional string array: a name per mode label.
-``env``         optional string: ``"circle"``, ``"traffic"`` or ``"custom"`` (default).
+``env``         optional string: the task the data came from (informational; default ``"custom"``).
 
 Other keys are ignored.  Every trajectory must be finite and have at least ``min_length``
 points (the caller passes the encoder window + 1).  Problems raise :class:`DemoFileError`,
@@ -36,18 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.envs import (
-    ENV_NAMES,
-    EXPERT_MODE_NAMES,
-    Expert,
-    KinematicVecEnv,
-    spec_by_name,
-)
-
 __all__ = [
     "ExpertSet",
     "DemoFileError",
-    "generate_experts",
     "save_demos",
     "load_demos",
 ]
@@ -59,7 +52,8 @@ class DemoFileError(ValueError):
     """A demonstration file that cannot be used (message names file, key and trajectory)."""
 
 
-def _frozen(arr: np.ndarray, dtype) -> np.ndarray:
+def frozen_copy(arr: np.ndarray, dtype) -> np.ndarray:
+    """A private, read-only copy of ``arr`` as ``dtype``."""
     out = np.array(arr, dtype=dtype)  # always a private copy
     out.setflags(write=False)
     return out
@@ -81,9 +75,12 @@ class ExpertSet:
     mode_names: tuple[str, ...] | None
     """Name of each mode label."""
     env: str
-    """``"circle"``, ``"traffic"`` or ``"custom"``."""
+    """The task the data came from (any non-empty string; ``"custom"`` for a user's points)."""
     source: str
     """Where the data came from (a file path or ``generated:...``), for messages."""
+    observations: tuple[np.ndarray, ...] | None = None
+    """Trajectory i: (L_i, obs_dim) float64 observations, where the state is not a position
+    history (then ``actions`` are required); None -> states are position histories."""
 
     def __post_init__(self) -> None:
         if isinstance(self.positions, np.ndarray) or not isinstance(self.positions, (tuple, list)):
@@ -108,8 +105,28 @@ class ExpertSet:
                 raise ValueError(f"ExpertSet.positions: trajectory {i} has {arr.shape[0]} points, needs at least 2")
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"ExpertSet.positions: trajectory {i} has non-finite values")
-            positions.append(_frozen(arr, np.float64))
+            positions.append(frozen_copy(arr, np.float64))
         object.__setattr__(self, "positions", tuple(positions))
+
+        if self.observations is not None:
+            if isinstance(self.observations, np.ndarray) or not isinstance(self.observations, (tuple, list)):
+                raise ValueError("ExpertSet.observations must be None or a tuple of (L_i, obs_dim) arrays")
+            if len(self.observations) != len(positions):
+                raise ValueError(f"ExpertSet.observations: {len(self.observations)} trajectories, positions has "
+                                 f"{len(positions)}")
+            if self.actions is None:
+                raise ValueError("ExpertSet.actions: required when observations are given")
+            observations = []
+            for i, (o, p) in enumerate(zip(self.observations, positions)):
+                arr = np.asarray(o)
+                width = observations[0].shape[1] if observations else (arr.shape[1] if arr.ndim == 2 else -1)
+                if arr.dtype.kind not in "fiu" or arr.shape != (p.shape[0], width) or width < 1:
+                    raise ValueError(f"ExpertSet.observations: trajectory {i} must be numeric with shape "
+                                     f"({p.shape[0]}, obs_dim), got {arr.dtype} {arr.shape}")
+                if not np.all(np.isfinite(arr)):
+                    raise ValueError(f"ExpertSet.observations: trajectory {i} has non-finite values")
+                observations.append(frozen_copy(arr, np.float64))
+            object.__setattr__(self, "observations", tuple(observations))
 
         if self.actions is not None:
             if isinstance(self.actions, np.ndarray) or not isinstance(self.actions, (tuple, list)):
@@ -119,9 +136,13 @@ class ExpertSet:
                     f"ExpertSet.actions: {len(self.actions)} trajectories, positions has {len(positions)}"
                 )
             actions = []
+            act_dim = dim
+            if self.observations is not None:     # actions of an environment: any width, the same for all
+                first = np.asarray(self.actions[0])
+                act_dim = first.shape[1] if first.ndim == 2 and first.shape[1] >= 1 else -1
             for i, (a, p) in enumerate(zip(self.actions, positions)):
                 arr = np.asarray(a)
-                expected = (p.shape[0] - 1, dim)
+                expected = (p.shape[0] - 1, act_dim)
                 if arr.dtype.kind not in "fiu" or arr.shape != expected:
                     raise ValueError(
                         f"ExpertSet.actions: trajectory {i} must be numeric with shape {expected}, "
@@ -129,7 +150,7 @@ class ExpertSet:
                     )
                 if not np.all(np.isfinite(arr)):
                     raise ValueError(f"ExpertSet.actions: trajectory {i} has non-finite values")
-                actions.append(_frozen(arr, np.float64))
+                actions.append(frozen_copy(arr, np.float64))
             object.__setattr__(self, "actions", tuple(actions))
 
         if self.mode_names is not None:
@@ -152,12 +173,10 @@ class ExpertSet:
                     f"ExpertSet.modes: label {int(modes.max())} has no name "
                     f"(mode_names has {len(self.mode_names)})"
                 )
-            object.__setattr__(self, "modes", _frozen(modes, np.int64))
+            object.__setattr__(self, "modes", frozen_copy(modes, np.int64))
 
-        if not isinstance(self.env, str) or self.env not in ENV_NAMES:
-            raise ValueError(f"ExpertSet.env must be one of {', '.join(ENV_NAMES)}, got {self.env!r}")
-        if self.env in ("circle", "traffic") and dim != 2:
-            raise ValueError(f"ExpertSet.env {self.env!r} needs 2-D positions, got dimension {dim}")
+        if not isinstance(self.env, str) or not self.env:
+            raise ValueError(f"ExpertSet.env must be a non-empty string, got {self.env!r}")
         if not isinstance(self.source, str):
             raise ValueError(f"ExpertSet.source must be a str, got {type(self.source).__name__}")
 
@@ -181,6 +200,10 @@ class ExpertSet:
 
     # -- data views --------------------------------------------------------------------------
 
+    @property
+    def act_dim(self) -> int:
+        return int(self.action_arrays()[0].shape[1])
+
     def action_arrays(self) -> tuple[np.ndarray, ...]:
         """Per-trajectory (L_i - 1, d) actions: the stored ones, or displacements."""
         if self.actions is not None:
@@ -191,10 +214,15 @@ class ExpertSet:
         """States s_0 .. s_{L_i-2} of trajectory i as (L_i - 1, history * d) float32.
 
         s_t is p_{t-history+1} .. p_t flattened oldest -> newest, with indices before 0
-        replaced by p_0 -- the same layout :class:`~common.envs.KinematicVecEnv` observes.
+        replaced by p_0 -- the same layout :class:`~common.envs.KinematicVecEnv` observes. A set
+        with observations returns its observations o_0 .. o_{L_i-2} instead (``history`` is 1 there).
         """
         if isinstance(history, bool) or not isinstance(history, numbers.Integral) or history < 1:
             raise ValueError(f"history must be an integer >= 1, got {history!r}")
+        if self.observations is not None:
+            if history != 1:
+                raise ValueError(f"history={history}: a set with observations has states of one step")
+            return self.observations[i][:-1].astype(np.float32)
         p = self.positions[i]
         steps = p.shape[0] - 1
         idx = np.arange(steps)[:, None] + np.arange(1 - history, 1)[None, :]
@@ -215,6 +243,7 @@ class ExpertSet:
             mode_names=self.mode_names,
             env=self.env,
             source=self.source,
+            observations=None if self.observations is None else tuple(self.observations[k] for k in picks),
         )
 
     def digest(self) -> str:
@@ -240,64 +269,9 @@ class ExpertSet:
             put(b"modes", self.modes.astype("<i8").tobytes())
         if self.mode_names is not None:
             put(b"mode_names", "\x00".join(self.mode_names).encode())
+        if self.observations is not None:
+            put(b"observations", np.concatenate(self.observations).astype("<f8").tobytes())
         return h.hexdigest()
-
-
-# ---------------------------------------------------------------------------------------------
-# Generation
-# ---------------------------------------------------------------------------------------------
-
-
-def generate_experts(spec_name: str, per_mode: int = 1024, seed: int = 0) -> ExpertSet:
-    """Run every expert of ``spec_name`` (``"circle"``/``"traffic"``) for ``per_mode`` episodes.
-
-    One vectorized environment per mode, seeded from ``seed`` and the mode index.  A
-    trajectory holds p_0 .. p_T where T is the step at which the episode ended; its actions
-    are the environment's effective (unit) actions.  Trajectories are ordered by mode.
-    """
-    spec = spec_by_name(spec_name)
-    if isinstance(per_mode, bool) or not isinstance(per_mode, numbers.Integral) or per_mode < 1:
-        raise ValueError(f"per_mode must be an integer >= 1, got {per_mode!r}")
-    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    names = EXPERT_MODE_NAMES[spec_name]
-    seeds = np.random.SeedSequence(int(seed)).spawn(len(names))
-    n, d, horizon = int(per_mode), spec.dim, spec.max_steps
-
-    positions: list[np.ndarray] = []
-    actions: list[np.ndarray] = []
-    modes: list[int] = []
-    for mode, mode_seed in enumerate(seeds):
-        env = KinematicVecEnv(spec, n, np.random.default_rng(mode_seed))
-        expert = Expert(spec_name, mode, n)
-        pos_buf = np.empty((horizon + 1, n, d))
-        act_buf = np.empty((horizon, n, d))
-        pos_buf[0] = env.position
-        end = np.zeros(n, dtype=np.int64)  # number of actions when the episode ended; 0 = running
-        for t in range(horizon):
-            raw = expert(env.position)
-            act_buf[t] = spec.effective_action(raw)
-            _, done = env.step(raw)
-            pos_buf[t + 1] = env.position
-            newly = done & (end == 0)
-            end[newly] = t + 1
-            if np.all(end > 0):
-                break
-        # step() reports done at max_steps, so every episode has ended here
-        for k in range(n):
-            T = int(end[k])
-            positions.append(pos_buf[: T + 1, k])
-            actions.append(act_buf[:T, k])
-            modes.append(mode)
-
-    return ExpertSet(
-        positions=tuple(positions),
-        actions=tuple(actions),
-        modes=np.asarray(modes, dtype=np.int64),
-        mode_names=tuple(names),
-        env=spec_name,
-        source=f"generated:{spec_name}:seed={int(seed)}:per_mode={n}",
-    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -511,10 +485,8 @@ def load_demos(path, *, min_length: int) -> ExpertSet:
                 raise fail("env", f"must be a single string, got {env_arr.dtype} {env_arr.shape}")
             value = env_arr.reshape(()).item()
             env = value.decode("utf-8", "replace") if isinstance(value, bytes) else str(value)
-            if env not in ENV_NAMES:
-                raise fail("env", f"must be one of {', '.join(ENV_NAMES)}, got {env!r}")
-            if env in ("circle", "traffic") and dim != 2:
-                raise fail("env", f"{env!r} needs 2-D positions, got d={dim}")
+            if not env or len(env) > 200:
+                raise fail("env", f"must be a non-empty string of at most 200 characters, got {env!r}")
 
         # -- values ---------------------------------------------------------------------------
         bad = _first_nonfinite(pos.astype(np.float64), starts)

@@ -1,7 +1,7 @@
-"""Vectorized kinematic environments and the scripted experts of the 2-D tasks.
+"""The kinematic point-mass environment and its spec.
 
-Every task in mmgail (circle, traffic and environments derived from a user's own
-demonstrations) is the same point-mass world:
+The 2-D tasks (circle, traffic) and environments derived from a user's own point demonstrations
+are the same point-mass world:
 
 * the state is the last ``history`` positions, flattened oldest -> newest, so a state has
   ``history * dim`` floats; at reset the whole history is filled with the start point p0;
@@ -10,14 +10,12 @@ demonstrations) is the same point-mass world:
   e_1 = (1, 0, ...)), ``"displacement"`` -> ``clip(a, -max_action, max_action)`` per axis;
 * Gaussian noise with std ``step_noise`` is added per axis to every step;
 * an episode ends when, after a step, any coordinate is ``<= low`` or ``>= high`` on its
-  axis, or when ``max_steps`` actions have been taken.
+  axis, or when ``max_steps`` actions have been taken. Either end is terminal: the learner does
+  not bootstrap through it (``truncated`` is always False), as the paper's tasks were trained.
 
 Environments never reset themselves; the caller resets the finished ones with
-``env.reset(mask=done)``.
-
-The experts are deterministic action rules (the stochasticity comes from the environment's
-noise).  They are vectorized over a batch of environments; see :func:`expert_actions` and
-:class:`Expert`.
+``env.reset(mask=done)``. The scripted experts of the built-in tasks live with their tasks
+(``learner/data/tasks/``).
 """
 
 from __future__ import annotations
@@ -29,28 +27,13 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 __all__ = [
-    "ENV_NAMES",
-    "BUILTIN_ENVS",
     "ACTION_RULES",
     "KinematicSpec",
-    "circle_spec",
-    "traffic_spec",
+    "direction_task",
     "custom_spec_from_demos",
-    "spec_by_name",
     "KinematicVecEnv",
-    "CIRCLE_MODE_NAMES",
-    "TRAFFIC_MODE_NAMES",
-    "EXPERT_MODE_NAMES",
-    "CHORD_LENGTH",
-    "expert_actions",
-    "initial_phase",
-    "Expert",
 ]
 
-#: Names a :class:`KinematicSpec` may carry.
-ENV_NAMES = ("circle", "traffic", "custom")
-#: Environments with built-in specs and experts (what :func:`spec_by_name` accepts).
-BUILTIN_ENVS = ("circle", "traffic")
 #: Ways an action becomes a step.
 ACTION_RULES = ("direction", "displacement")
 
@@ -105,7 +88,7 @@ class KinematicSpec:
     """Everything that defines one kinematic environment (validated on construction)."""
 
     name: str
-    """``"circle"``, ``"traffic"`` or ``"custom"``."""
+    """The task's name (any non-empty string; ``"custom"`` for one derived from demonstrations)."""
     dim: int
     """Position dimension d (the action has the same dimension)."""
     history: int
@@ -132,8 +115,8 @@ class KinematicSpec:
     """Optional (k, dim) candidate start points, one drawn uniformly per reset."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.name, str) or self.name not in ENV_NAMES:
-            raise _bad("name", self.name, f"must be one of {', '.join(ENV_NAMES)}")
+        if not isinstance(self.name, str) or not self.name:
+            raise _bad("name", self.name, "must be a non-empty string")
         dim = _as_int("dim", self.dim, 1)
         history = _as_int("history", self.history, 1)
         max_steps = _as_int("max_steps", self.max_steps, 1)
@@ -212,6 +195,29 @@ class KinematicSpec:
         """Length of an action (equals ``dim``)."""
         return self.dim
 
+    kind = "kinematic"
+    """What the learner asks of a spec to tell kinematic tasks from Gymnasium ones
+    (:class:`common.gym_env.GymSpec` says ``"gymnasium"``)."""
+
+    def make_vec_env(self, num_envs: int, rng: np.random.Generator) -> "KinematicVecEnv":
+        """The actors' environment factory: ``num_envs`` copies stepped together."""
+        return KinematicVecEnv(self, num_envs, rng)
+
+    def positions(self, obs: np.ndarray) -> np.ndarray:
+        """The current position in each state (..., obs_dim) -> (..., dim), float64."""
+        obs = np.asarray(obs)
+        return obs[..., (self.history - 1) * self.dim:].astype(np.float64)
+
+    def obs_abs_max(self) -> float:
+        """Largest |value| a state can hold: the box with one box span of margin (the last step
+        may leave it)."""
+        low, high = np.asarray(self.low, dtype=np.float64), np.asarray(self.high, dtype=np.float64)
+        return float(np.max(np.maximum(np.abs(low), np.abs(high))) + np.max(high - low))
+
+    def action_abs_max(self) -> float:
+        """The per-axis clip of an action (1 for the direction rule, which only reads its direction)."""
+        return float(self.max_action)
+
     def effective_action(self, a: np.ndarray) -> np.ndarray:
         """Map raw actions (..., dim) to what the environment applies before speed and noise.
 
@@ -232,31 +238,10 @@ class KinematicSpec:
         return np.where(tiny, e1, unit)
 
 
-def _direction_task(name: str, history: int, **values) -> KinematicSpec:
+def direction_task(name: str, history: int, **values) -> KinematicSpec:
     """A built-in task: unit-direction actions at speed 0.02 from a start near the origin."""
     return KinematicSpec(name=name, dim=2, history=history, action_rule="direction", speed=0.02, max_action=1.0,
                          start_center=(0.0, 0.0), **values)
-
-
-def circle_spec(history: int = 5) -> KinematicSpec:
-    """The circle task: unit-direction actions, speed 0.02, box |x|, |y| < 1, 256 steps."""
-    return _direction_task("circle", history, max_steps=256, step_noise=0.0005, start_noise=0.01,
-                           low=(-1.0, -1.0), high=(1.0, 1.0))
-
-
-def traffic_spec(history: int = 5) -> KinematicSpec:
-    """The traffic task: speed 0.02, box |x| < 1, |y| < 0.5, 80 steps."""
-    return _direction_task("traffic", history, max_steps=80, step_noise=0.001, start_noise=0.008,
-                           low=(-1.0, -0.5), high=(1.0, 0.5))
-
-
-def spec_by_name(name: str) -> KinematicSpec:
-    """Built-in spec for ``"circle"`` or ``"traffic"``."""
-    if name == "circle":
-        return circle_spec()
-    if name == "traffic":
-        return traffic_spec()
-    raise ValueError(f"unknown environment {name!r}; allowed: {', '.join(BUILTIN_ENVS)}")
 
 
 def custom_spec_from_demos(
@@ -346,6 +331,12 @@ class KinematicVecEnv:
         """Actions taken in the current episode of each env, (num_envs,) int (a copy)."""
         return self._steps.copy()
 
+    @property
+    def truncated(self) -> np.ndarray:
+        """Which envs' last step ended the episode by a time limit to bootstrap through: none (both
+        of this environment's ends are terminal, see the module docstring)."""
+        return np.zeros(self.num_envs, dtype=bool)
+
     def observation(self) -> np.ndarray:
         """Current states, (num_envs, obs_dim) float32."""
         return self._hist.reshape(self.num_envs, -1).astype(np.float32)
@@ -409,136 +400,3 @@ class KinematicVecEnv:
         out = np.any((new_pos <= self._low) | (new_pos >= self._high), axis=1)
         done = out | (self._steps >= spec.max_steps)
         return self.observation(), done
-
-
-# ---------------------------------------------------------------------------------------------
-# Experts
-# ---------------------------------------------------------------------------------------------
-
-#: Mode labels of the circle experts (index = label).
-CIRCLE_MODE_NAMES = ("small_ccw", "large_ccw", "lower_cw")
-#: Mode labels of the traffic experts (index = label).
-TRAFFIC_MODE_NAMES = ("forward", "left", "right")
-EXPERT_MODE_NAMES = {"circle": CIRCLE_MODE_NAMES, "traffic": TRAFFIC_MODE_NAMES}
-
-#: Length of the chord between the projected position and the expert's target point.
-CHORD_LENGTH = 0.01
-
-# (centre, radius, +1 counter-clockwise / -1 clockwise)
-_CIRCLE_PATHS = (
-    ((0.0, 0.1), 0.1, 1.0),
-    ((0.0, 0.4), 0.4, 1.0),
-    ((0.0, -0.3), 0.3, -1.0),
-)
-
-_TRAFFIC_FORWARD_GOAL = (1.1, 0.0)
-_TRAFFIC_TURN_START_X = 0.16
-_TRAFFIC_TURN_RADIUS = 0.535
-_TRAFFIC_TURN_CENTER_Y = 0.5
-_TRAFFIC_TURN_END_Y = 0.3
-_TRAFFIC_EXIT_GOAL = (0.6, 0.6)
-
-# traffic phases (left/right experts): only ever increase
-PHASE_STRAIGHT, PHASE_TURNING, PHASE_HEADING = 0, 1, 2
-
-
-def _unit(v: np.ndarray, fallback: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(v, axis=1, keepdims=True)
-    small = norm < 1e-12
-    return np.where(small, fallback, v / np.where(small, 1.0, norm))
-
-
-def _chord_ahead(positions: np.ndarray, center, radius: float, sign: float) -> np.ndarray:
-    """Unit vectors from each position to the point one chord ahead on the circle."""
-    c = np.asarray(center, dtype=np.float64)
-    rel = positions - c
-    # a position exactly at the centre has no projection: take the circle point below it
-    radial = _unit(rel, np.array([0.0, -1.0]))
-    angle = sign * 2.0 * math.asin(CHORD_LENGTH / (2.0 * radius))
-    cos_a, sin_a = math.cos(angle), math.sin(angle)
-    rotated = np.stack(
-        [cos_a * radial[:, 0] - sin_a * radial[:, 1], sin_a * radial[:, 0] + cos_a * radial[:, 1]],
-        axis=1,
-    )
-    target = c + radius * rotated
-    # tangent in the travel direction, used if the target coincides with the position
-    tangent = sign * np.stack([-radial[:, 1], radial[:, 0]], axis=1)
-    return _unit(target - positions, tangent)
-
-
-def _towards(positions: np.ndarray, goal) -> np.ndarray:
-    return _unit(np.asarray(goal, dtype=np.float64) - positions, np.array([1.0, 0.0]))
-
-
-def _check_mode(spec_name: str, mode: int) -> None:
-    if spec_name not in EXPERT_MODE_NAMES:
-        raise ValueError(f"no experts for environment {spec_name!r}; allowed: {', '.join(BUILTIN_ENVS)}")
-    names = EXPERT_MODE_NAMES[spec_name]
-    if isinstance(mode, bool) or not isinstance(mode, numbers.Integral) or not 0 <= mode < len(names):
-        raise ValueError(f"{spec_name} expert mode must be an integer in [0, {len(names) - 1}], got {mode!r}")
-
-
-def initial_phase(num_envs: int) -> np.ndarray:
-    """Phase state of freshly reset experts."""
-    return np.zeros(num_envs, dtype=np.int64)
-
-
-def expert_actions(
-    spec_name: str, mode: int, positions: np.ndarray, phase: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Expert actions for a batch of positions (n, 2).
-
-    Returns ``(actions (n, 2) unit vectors, new phase (n,))``.  ``phase`` is the per-env phase
-    of the traffic turning experts (0 straight, 1 turning, 2 heading out; start from
-    :func:`initial_phase`); the circle experts and the forward expert ignore it and return it
-    unchanged.  The input phase array is not modified.
-    """
-    _check_mode(spec_name, mode)
-    positions = np.asarray(positions, dtype=np.float64)
-    if positions.ndim != 2 or positions.shape[1] != 2:
-        raise ValueError(f"positions must have shape (n, 2), got {positions.shape}")
-    n = positions.shape[0]
-    phase = initial_phase(n) if phase is None else np.array(phase, dtype=np.int64)
-    if phase.shape != (n,):
-        raise ValueError(f"phase must have shape ({n},), got {phase.shape}")
-
-    if spec_name == "circle":
-        center, radius, sign = _CIRCLE_PATHS[mode]
-        return _chord_ahead(positions, center, radius, sign), phase
-
-    if mode == 0:  # forward
-        return _towards(positions, _TRAFFIC_FORWARD_GOAL), phase
-
-    # left (mode 1) or its mirror image right (mode 2): work in the left expert's frame
-    flip = 1.0 if mode == 1 else -1.0
-    p = positions * np.array([1.0, flip])
-    phase = np.where((phase == PHASE_STRAIGHT) & (p[:, 0] > _TRAFFIC_TURN_START_X), PHASE_TURNING, phase)
-    phase = np.where((phase == PHASE_TURNING) & (p[:, 1] >= _TRAFFIC_TURN_END_Y), PHASE_HEADING, phase)
-    straight = np.broadcast_to(np.array([1.0, 0.0]), p.shape)
-    turning = _chord_ahead(p, (0.0, _TRAFFIC_TURN_CENTER_Y), _TRAFFIC_TURN_RADIUS, 1.0)
-    heading = _towards(p, _TRAFFIC_EXIT_GOAL)
-    which = phase[:, None]
-    a = np.where(which == PHASE_STRAIGHT, straight, np.where(which == PHASE_TURNING, turning, heading))
-    return a * np.array([1.0, flip]), phase
-
-
-class Expert:
-    """A batch of ``num_envs`` experts of one mode, holding the traffic phase state."""
-
-    def __init__(self, spec_name: str, mode: int, num_envs: int):
-        _check_mode(spec_name, mode)
-        self.spec_name = spec_name
-        self.mode = int(mode)
-        self.phase = initial_phase(num_envs)
-
-    def reset(self, mask: np.ndarray | None = None) -> None:
-        """Return the experts where ``mask`` is True (all when None) to their first phase."""
-        if mask is None:
-            self.phase[:] = PHASE_STRAIGHT
-        else:
-            self.phase[np.asarray(mask, dtype=bool)] = PHASE_STRAIGHT
-
-    def __call__(self, positions: np.ndarray) -> np.ndarray:
-        """Actions (n, 2) for the current positions; advances the phase state."""
-        actions, self.phase = expert_actions(self.spec_name, self.mode, positions, self.phase)
-        return actions

@@ -28,8 +28,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from common.demos import generate_experts  # noqa: E402
-from common.envs import KinematicVecEnv, spec_by_name  # noqa: E402
+from common.envs import KinematicVecEnv  # noqa: E402
+from learner.data.task import generate_experts, spec_by_name  # noqa: E402
 
 
 def make_env_class():

@@ -418,3 +418,43 @@ def test_mean_stats_and_finite_check_against_naive_values():
     assert _finite(torch.tensor(1.0), torch.tensor(-3e38))
     for bad in (float("nan"), float("inf"), -float("inf")):
         assert not _finite(torch.tensor(1.0), torch.tensor(bad))
+
+
+def test_task_names_appear_only_in_the_registry_and_their_own_modules():
+    """A task is one module plus one registry entry: no other code compares with, or branches on, a
+    task's name (the paper's per-task numbers in the model registry are data keyed by it)."""
+    from common.tasks import REGISTRY
+    names = {e.name: e.module for e in REGISTRY.values()}
+    allowed = {ROOT / "common" / "tasks.py", ROOT / "common" / "models.py"}
+    found = []
+    for path in list(ROOT.glob("common/*.py")) + list(ROOT.glob("actors/*.py")) + list(ROOT.glob("learner/**/*.py")):
+        if path in allowed:
+            continue
+        tree = ast.parse(path.read_text())
+        keys = {id(n.slice) for n in ast.walk(tree) if isinstance(n, ast.Subscript)}   # a result's JSON keys
+        keys |= {id(k) for n in ast.walk(tree) if isinstance(n, ast.Dict) for k in n.keys if k is not None}
+        for node in ast.walk(tree):
+            if id(node) in keys:
+                continue
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value in names:
+                own = path.parent.name == "tasks" and path.stem == names[node.value]
+                if not own:
+                    found.append(f"{path.relative_to(ROOT)}:{node.lineno}: {node.value!r}")
+    assert found == []
+
+
+def test_every_registered_task_has_a_module_with_a_loader():
+    import importlib
+
+    from common.tasks import REGISTRY, task_entry
+    for entry in REGISTRY.values():
+        mod = importlib.import_module(f"learner.data.tasks.{entry.module}")
+        assert callable(mod.load), entry.name
+    assert task_entry("gym:Pendulum-v1").name == "gym" and task_entry("gym").name == "gym"
+    assert task_entry("runs/my.npz").name == "npz"
+    with pytest.raises(ValueError, match="not a task"):
+        task_entry("gymnasium")
+    with pytest.raises(ValueError, match="not a task"):
+        task_entry(".npz")
+    with pytest.raises(ValueError, match="not a task"):
+        task_entry("npz")

@@ -380,8 +380,8 @@ def test_the_paper_preset_switches_off_exactly_what_mmgail_adds():
 def test_task_defaults_apply_to_keys_the_user_leaves_out(tmp_path):
     """traffic's corrective term is off unless asked for; circle (and a user's file) keep the
     field default; an explicit value (--set, a file, a saved config) always wins."""
-    from common.config import TASK_DEFAULTS
-    assert TASK_DEFAULTS["traffic"] == {"corrective_coef": 0.0}
+    from common.tasks import REGISTRY, task_defaults
+    assert task_defaults("traffic") == {"corrective_coef": 0.0}
     assert TrainConfig().corrective_coef == 0.2
     assert TrainConfig.load(env="traffic").corrective_coef == 0.0
     assert TrainConfig.load(env="circle").corrective_coef == 0.2
@@ -397,6 +397,6 @@ def test_task_defaults_apply_to_keys_the_user_leaves_out(tmp_path):
         p.write_text(cfg.to_toml())
         assert TrainConfig.load(p) == cfg
     # every task default names a real key with a value its checks accept
-    for task, d in TASK_DEFAULTS.items():
-        TrainConfig.from_mapping({"env": task, **d})
+    for entry in REGISTRY.values():
+        TrainConfig.from_mapping({"env": entry.usage.replace("PATH", "x").replace("[:ID]", ""), **dict(entry.defaults)})
     assert "corrective_coef = 0.2; traffic: 0.0" in describe_keys()

@@ -8,8 +8,9 @@ import pytest
 import torch
 
 from common.config import TrainConfig
-from common.demos import generate_experts
-from common.envs import KinematicSpec, circle_spec
+from learner.data.task import generate_experts
+from common.envs import KinematicSpec
+from learner.data.tasks.circle import spec as circle_spec
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.algo.learner import Learner
 from learner.algo.sampler import ExpertSampler

@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.demos import DemoFileError, ExpertSet, generate_experts, load_demos, save_demos
-from common.envs import TRAFFIC_MODE_NAMES, KinematicVecEnv, spec_by_name
+from common.demos import DemoFileError, ExpertSet, load_demos, save_demos
+from common.envs import KinematicVecEnv
+from learner.data.task import generate_experts, scripted_task, spec_by_name
+from learner.data.tasks.traffic import MODE_NAMES as TRAFFIC_MODE_NAMES
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +74,8 @@ def test_states_layout_hand_built():
         {"actions": (np.zeros((2, 2)), np.zeros((2, 2)))},
         {"modes": np.array([0])},
         {"modes": np.array([0, 2])},
-        {"env": "moon"},
-        {"env": "circle", "positions": (np.zeros((3, 3)), np.zeros((2, 3)))},
+        {"env": ""},
+        {"env": 7},
     ],
 )
 def test_expert_set_validation(changes):
@@ -185,11 +187,11 @@ def test_states_match_env_during_generation():
     spec = spec_by_name("circle")
     es = generate_experts("circle", per_mode=3, seed=11)
     # re-run mode 0 with the same seeding as generate_experts and compare the observations
-    from common.envs import Expert
+    from learner.data.tasks.scripted import Expert
 
     seeds = np.random.SeedSequence(11).spawn(3)
     env = KinematicVecEnv(spec, 3, np.random.default_rng(seeds[0]))
-    expert = Expert("circle", 0, 3)
+    expert = Expert(scripted_task("circle"), 0, 3)
     obs = [env.observation()]
     for _ in range(spec.max_steps - 1):
         o, _ = env.step(expert(env.position))
@@ -264,8 +266,7 @@ GOOD_LEN = np.array([4, 6])
         (dict(positions=GOOD_POS, lengths=GOOD_LEN, modes=np.array([0, 2]), mode_names=np.array(["x", "y"])),
          "modes", "trajectory 1"),
         (dict(positions=GOOD_POS, lengths=GOOD_LEN, mode_names=np.array([1, 2])), "mode_names", "string"),
-        (dict(positions=GOOD_POS, lengths=GOOD_LEN, env=np.array("moon")), "env", "moon"),
-        (dict(positions=np.zeros((10, 3)), lengths=GOOD_LEN, env=np.array("circle")), "env", "2-D"),
+        (dict(positions=GOOD_POS, lengths=GOOD_LEN, env=np.array("")), "env", "non-empty"),
     ],
 )
 def test_load_errors_name_file_and_key(tmp_path, arrays, key, extra):

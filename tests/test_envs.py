@@ -8,18 +8,21 @@ import math
 import numpy as np
 import pytest
 
-from common.envs import (
-    CIRCLE_MODE_NAMES,
-    TRAFFIC_MODE_NAMES,
-    Expert,
-    KinematicSpec,
-    KinematicVecEnv,
-    circle_spec,
-    custom_spec_from_demos,
-    expert_actions,
-    spec_by_name,
-    traffic_spec,
-)
+from common.envs import KinematicSpec, KinematicVecEnv, custom_spec_from_demos
+from learner.data.task import scripted_task, spec_by_name
+from learner.data.tasks import scripted
+from learner.data.tasks.circle import MODE_NAMES as CIRCLE_MODE_NAMES
+from learner.data.tasks.circle import spec as circle_spec
+from learner.data.tasks.traffic import MODE_NAMES as TRAFFIC_MODE_NAMES
+from learner.data.tasks.traffic import spec as traffic_spec
+
+
+def Expert(name: str, mode: int, n: int) -> scripted.Expert:
+    return scripted.Expert(scripted_task(name), mode, n)
+
+
+def expert_actions(name: str, mode: int, positions, phase=None):
+    return scripted.expert_actions(scripted_task(name), mode, positions, phase)
 
 
 def quiet(spec: KinematicSpec, **changes) -> KinematicSpec:
@@ -65,8 +68,10 @@ def test_builtin_spec_numbers():
 
 
 def test_spec_by_name_unknown_lists_allowed():
-    with pytest.raises(ValueError, match="circle, traffic"):
+    with pytest.raises(ValueError, match="no scripted experts"):
         spec_by_name("motion")
+    with pytest.raises(ValueError, match="circle, traffic"):
+        spec_by_name("no-such-task")
 
 
 @pytest.mark.parametrize(
@@ -85,7 +90,7 @@ def test_spec_by_name_unknown_lists_allowed():
         ({"start_center": (0.0,)}, "start_center"),
         ({"start_center": (5.0, 0.0)}, "start_center"),
         ({"low": (2.0, -1.0)}, "high"),
-        ({"name": "maze"}, "name"),
+        ({"name": ""}, "name"),
         ({"start_points": np.zeros((3, 3))}, "start_points"),
         ({"start_points": np.array([[0.0, 0.0], [1.5, 0.0]])}, "start_points"),
     ],

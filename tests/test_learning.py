@@ -3,8 +3,8 @@ import numpy as np
 import torch
 
 from common.config import TrainConfig
-from common.demos import generate_experts
-from common.envs import circle_spec
+from learner.data.task import generate_experts
+from learner.data.tasks.circle import spec as circle_spec
 from learner.eval import scores
 from common.expert_arrays import build_expert_arrays
 from learner.algo.learner import Learner
@@ -89,8 +89,8 @@ def _restoring_angles(learner, arrays, es, offset: float) -> float:
     """Mean angle (radians, + = toward the centre) of the policy mean's step relative to the
     tangent, on the large circle (mode 1) at radius r + offset, history along that offset circle,
     with the code of each mode-1 demonstration's first window (12 points x 32 codes)."""
-    from common.envs import _CIRCLE_PATHS
-    (cx, cy), r, sgn = _CIRCLE_PATHS[1]
+    from learner.data.tasks.circle import PATHS
+    (cx, cy), r, sgn = PATHS[1]
     traj = np.flatnonzero(es.modes == 1)
     with torch.no_grad():
         mu, _ = learner.nets.encoder(torch.from_numpy(arrays.window_features(arrays.window_offsets[traj])))

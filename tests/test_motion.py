@@ -347,4 +347,4 @@ def test_motion_train_generate_interpolate_eval(tmp_path, capsys):
 def test_no_manifold_flag_needs_motion(capsys):
     from learner.tools.cli import main
     assert main(["train", "--env", "circle", "--no-manifold", "--iterations", "1"]) == 2
-    assert "--no-manifold applies to --env motion" in capsys.readouterr().err
+    assert "--no-manifold applies to a task with a pose manifold (motion), not 'circle'" in capsys.readouterr().err

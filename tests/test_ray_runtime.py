@@ -125,7 +125,7 @@ def _bad_messages(oversize_bytes, spec_obs=10):
 
 def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
     import zmq
-    from common.envs import circle_spec
+    from learner.data.tasks.circle import spec as circle_spec
     from learner.runtime.ray_service import expected_message_bytes, train_ray
     cfg = tiny(iterations=3)
     # over the decoder's limit (2x the expected size) but under ZeroMQ's own cut-off (8x)

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from common.demos import ExpertSet, generate_experts
+from common.demos import ExpertSet
+from learner.data.task import generate_experts
 from common.expert_arrays import build_expert_arrays
 from learner.algo.sampler import ExpertSampler
 

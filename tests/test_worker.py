@@ -4,8 +4,8 @@ import torch
 
 from actors.worker import RolloutWorker
 from common.config import TrainConfig
-from common.demos import generate_experts
-from common.envs import traffic_spec
+from learner.data.task import generate_experts
+from learner.data.tasks.traffic import spec as traffic_spec
 from common.expert_arrays import build_expert_arrays
 from learner.algo.learner import Learner
 

@@ -14,7 +14,6 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
-import numpy as np
 
 from common.config import TrainConfig
 from common.trajectory import Rollout
@@ -39,13 +38,12 @@ def expected_message_bytes(cfg: TrainConfig, spec) -> int:
 
 def plausibility_bounds(cfg: TrainConfig, spec) -> dict[str, float]:
     """Bounds no rollout of this task can pass (for :class:`common.wire.WireSpec`): observations
-    are positions inside the task's box (one box span of margin: the last step may leave it);
+    within the spec's ``obs_abs_max()`` (a kinematic task: its box with one box span of margin);
     raw actions within 1,000 times the action clip; behaviour log-probabilities at most the
     density peak of the narrowest policy (log-std >= ``log_std_min``) and above -1e4; epsilons are
     standard normal (|eps| > 20 has probability ~1e-88)."""
-    low, high = np.asarray(spec.low, dtype=np.float64), np.asarray(spec.high, dtype=np.float64)
-    return {"obs_abs_max": float(np.max(np.maximum(np.abs(low), np.abs(high))) + np.max(high - low)),
-            "action_abs_max": 1e3 * max(1.0, float(spec.max_action)),
+    return {"obs_abs_max": spec.obs_abs_max(),
+            "action_abs_max": 1e3 * max(1.0, spec.action_abs_max()),
             "logp_min": -1e4, "logp_max": float(spec.act_dim * max(1.0, -cfg.log_std_min)),
             "eps_abs_max": 20.0}
 

@@ -12,6 +12,7 @@ from pathlib import Path
 from common.atomic import atomic_write_text
 from common.config import ConfigError, TrainConfig, describe_keys
 from common.models import MODEL_NAMES, model_spec
+from common.tasks import DEFAULT_TASK, describe_choices
 
 
 class UserError(Exception):
@@ -78,11 +79,11 @@ def cmd_train(args) -> int:
                                seed=args.seed, runtime=args.runtime, actors=args.actors,
                                metrics_port=args.metrics_port, mode=args.mode,
                                motion_manifold=False if args.no_manifold else None, model=args.model)
-        if args.no_manifold and cfg.env != "motion":
-            raise UserError(f"--no-manifold applies to --env motion, not {cfg.env!r}")
-        suffix = "-no-manifold" if cfg.env == "motion" and not cfg.motion_manifold else ""
+        from learner.data.task import run_name, task_module
+        if args.no_manifold and not getattr(task_module(cfg.env), "HAS_MANIFOLD", False):
+            raise UserError(f"--no-manifold applies to a task with a pose manifold (motion), not {cfg.env!r}")
         model = model_spec(cfg.model).run_suffix
-        run_dir = Path(args.out) if args.out else Path("runs") / f"{Path(cfg.env).stem}{suffix}{model}-seed{cfg.seed}"
+        run_dir = Path(args.out) if args.out else Path("runs") / f"{run_name(cfg)}{model}-seed{cfg.seed}"
     from learner.runtime.trainer import train
     train(cfg, run_dir, resume=bool(args.resume), address=args.address)
     print(f"evaluate with: mmgail eval {run_dir}")
@@ -184,9 +185,10 @@ def cmd_reproduce(args) -> int:
 
 
 def cmd_demos(args) -> int:
-    from common.demos import generate_experts, save_demos
-    if args.env not in ("circle", "traffic"):
-        raise UserError(f"--env {args.env!r}: demos can be generated for 'circle' or 'traffic'")
+    from common.demos import save_demos
+    from learner.data.task import generate_experts, task_module
+    if not hasattr(task_module(args.env), "expert_actions"):
+        raise UserError(f"--env {args.env!r}: has no scripted experts to record")
     if args.per_mode < 1:
         raise UserError(f"--per-mode {args.per_mode}: must be >= 1")
     es = generate_experts(args.env, args.per_mode, args.seed)
@@ -203,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a model", formatter_class=argparse.RawDescriptionHelpFormatter,
                        epilog="config keys (--set key=value or in FILE.toml):\n" + describe_keys())
     t.add_argument("--config", metavar="FILE.toml", help="TOML file with config keys")
-    t.add_argument("--env", help="circle | traffic | motion | PATH.npz (default: circle)")
+    t.add_argument("--env", help=f"{describe_choices()} (default: circle)")
     t.add_argument("--model", choices=MODEL_NAMES,
                    help="model to train (default: ours); see the config key 'model'")
     t.add_argument("--no-manifold", action="store_true",
@@ -259,7 +261,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="measure throughput and memory; prints JSON")
     b.add_argument("what", nargs="?", default="all", choices=("all", "wire", "rollout", "learner", "ppo", "e2e"))
-    b.add_argument("--env", default="circle")
+    b.add_argument("--env", default=DEFAULT_TASK)
     b.add_argument("--seconds", type=float, default=5.0, help="duration of each micro-benchmark")
     b.add_argument("--actors", default="1,2,4,8", help="actor counts for the end-to-end runs")
     b.add_argument("--iterations", type=int, default=12, help="iterations per end-to-end run (first 2 are warm-up)")
@@ -270,7 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.set_defaults(func=lambda a: __import__("learner.tools.bench", fromlist=["main_bench"]).main_bench(a))
 
     r = sub.add_parser("reproduce", help="train and evaluate every model of the paper's comparison; tables")
-    r.add_argument("--env", default="circle", help="circle | traffic | motion | PATH.npz")
+    r.add_argument("--env", default=DEFAULT_TASK, help=describe_choices())
     r.add_argument("--seeds", type=int, default=3, help="seeds per model (0 .. N-1)")
     r.add_argument("--out", help="output directory (default: runs/reproduce-<env>)")
     r.add_argument("--models", default=",".join(MODEL_NAMES),
@@ -283,7 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_reproduce)
 
     d = sub.add_parser("demos", help="write a built-in task's expert demonstrations to .npz")
-    d.add_argument("--env", default="circle")
+    d.add_argument("--env", default=DEFAULT_TASK)
     d.add_argument("--out", default="demos.npz")
     d.add_argument("--per-mode", type=int, default=1024)
     d.add_argument("--seed", type=int, default=0)

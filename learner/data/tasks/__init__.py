@@ -1,0 +1,1 @@
+"""One module a task: see the task registry, ``common/tasks.py``."""
