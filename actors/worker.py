@@ -5,6 +5,10 @@ The worker runs the small MLPs in numpy from published weights (no torch needed 
 episode gets one z for its whole length: the worker draws an expert window index and
 epsilon ~ N(0, I), and sets z = mu(window) + sigma(window) * epsilon with its copy of the encoder.
 Episodes continue across calls to :meth:`RolloutWorker.rollout`, as in standard PPO.
+
+The environment comes from the task's spec (``spec.make_vec_env``): the kinematic point world or
+a batch of Gymnasium environments. An episode that a time limit ends (``env.truncated``) is
+reported with its final observation, so that the learner can bootstrap through the cut.
 """
 
 from __future__ import annotations
@@ -81,6 +85,9 @@ class RolloutWorker:
         acts = np.empty((horizon, B, ad), np.float32)
         logp = np.empty((horizon, B), np.float32)
         dones = np.empty((horizon, B), bool)
+        truncs = np.zeros((horizon, B), bool)
+        finals: list[np.ndarray] = []
+        final_env: list[int] = []
         wins = np.empty((horizon, B), np.int64)
         epss = np.empty((horizon, B, self.latent_dim), np.float32)
         ended: list[tuple[int, int]] = []   # (env, length)
@@ -92,15 +99,23 @@ class RolloutWorker:
             dones[t] = done
             self._ep_len += 1
             if done.any():
+                cut = self.env.truncated & done
+                if cut.any():
+                    truncs[t] = cut
+                    finals.append(np.array(nxt[cut], dtype=np.float32))
+                    final_env.extend(np.flatnonzero(cut).tolist())
                 ended.extend(zip(np.flatnonzero(done).tolist(), self._ep_len[done].tolist()))
                 self._ep_len[done] = 0
                 nxt = self.env.reset(mask=done)
                 self._new_latents(done)
             self._obs = nxt
         self._last_ended = ended
+        self._last_final_env = np.asarray(final_env, dtype=np.int64)
+        final_obs = np.concatenate(finals) if finals else np.zeros((0, od), np.float32)
         return Rollout(actor=self.actor_index, version=self.version, obs=obs, actions=acts, logp=logp,
                        dones=dones, window_idx=wins, eps=epss, last_obs=self._obs.copy(),
-                       episode_lengths=np.asarray([n for _, n in ended], dtype=np.int64))
+                       episode_lengths=np.asarray([n for _, n in ended], dtype=np.int64),
+                       truncated=truncs, final_obs=final_obs)
 
     def rollout_split(self, horizon: int, parts: int) -> list[Rollout]:
         """One rollout of all envs, returned as ``parts`` records of num_envs/parts envs each,
@@ -117,8 +132,10 @@ class RolloutWorker:
         for p in range(parts):
             sl = slice(p * k, (p + 1) * k)
             lens = [n for e, n in self._last_ended if sl.start <= e < sl.stop]
+            mine = (self._last_final_env >= sl.start) & (self._last_final_env < sl.stop)
             out.append(Rollout(actor=self.actor_index + p, version=r.version, obs=r.obs[:, sl],
                                actions=r.actions[:, sl], logp=r.logp[:, sl], dones=r.dones[:, sl],
                                window_idx=r.window_idx[:, sl], eps=r.eps[:, sl], last_obs=r.last_obs[sl],
-                               episode_lengths=np.asarray(lens, dtype=np.int64)))
+                               episode_lengths=np.asarray(lens, dtype=np.int64),
+                               truncated=r.truncated[:, sl], final_obs=r.final_obs[mine]))
         return out

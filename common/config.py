@@ -23,7 +23,7 @@ from typing import Any, Mapping
 
 from common.models import DEFAULT_MODEL, MODEL_NAMES, describe_models, model_spec
 from common.tasks import REGISTRY as TASKS
-from common.tasks import DEFAULT_TASK, describe_tasks, task_defaults, task_entry
+from common.tasks import DEFAULT_TASK, DEMOS_TASK, describe_tasks, task_defaults, task_entry
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -66,7 +66,16 @@ class TrainConfig:
                            lo=0, area="data")
     heldout_fraction: float = _f(
         0.1, "Share of a user's .npz trajectories kept out of training for evaluation.", lo=0.0, hi=0.5, area="data")
-    max_steps: int = _f(0, "Episode length cap for a user's demos; 0 = longest demonstration.", lo=0, hi=1000000, area="data")
+    max_steps: int = _f(0, "Episode length cap: for a user's .npz the longest demonstration when 0; for a Gymnasium "
+                        "task its time limit (0 = the dataset's or the environment's own).", lo=0, hi=1000000, area="data")
+    demos: str = _f("", "Demonstrations of a Gymnasium task: a local Minari dataset id (under MINARI_DATASETS_PATH), a "
+                    "Minari dataset directory, or an .npz with observations, actions and lengths or offsets; '' = the "
+                    "task's own scripted expert (maze3).", area="data")
+    env_module: str = _f("", "A module to import before making a Gymnasium environment, in the learner and in every "
+                         "actor: the one that registers your own environment's id (e.g. 'my_package.envs'); '' = "
+                         "the known packages (gymnasium_robotics, highway_env) by the id's prefix.", area="data")
+    env_kwargs: str = _f("", "Keyword arguments of a Gymnasium environment, as a JSON object (e.g. "
+                         "'{\"continuing_task\": false}'); '' = none, or the ones the Minari dataset records.", area="data")
     # --- pose data of the motion task ---------------------------------------------------------
     motion_source: str = _f("procedural", "Pose data of the motion task: 'procedural' (built-in walk/run "
                             "generator), an AMASS .npz or BVH file, or a directory of them.", area="pose")
@@ -273,7 +282,8 @@ class TrainConfig:
     def from_mapping(cls, data: Mapping[str, Any], *, origin: str = "config") -> "TrainConfig":
         """Build from a flat mapping (TOML tables are flattened: ``[ppo] clip = 0.1`` is ``clip``).
         A key the mapping leaves out takes its task's default (the task registry's ``defaults``,
-        ``common/tasks.py``), if the task has one, else the field's."""
+        ``common/tasks.py``), if the task has one, else the field's. A mapping that names ``demos``
+        and no ``env`` trains on the environment the demonstrations record (``env = "gym"``)."""
         flat = _flatten(data, origin)
         known = {f.name: f for f in fields(cls)}
         unknown = sorted(set(flat) - set(known))
@@ -281,6 +291,8 @@ class TrainConfig:
             raise ConfigError(f"{origin}: unknown key(s) {', '.join(repr(k) for k in unknown)}; "
                               f"known keys: {', '.join(sorted(known))}")
         values = {k: _coerce(known[k], v, origin) for k, v in flat.items()}
+        if values.get("demos") and "env" not in values:
+            values["env"] = DEMOS_TASK      # the environment that the demonstrations record
         task = values.get("env", known["env"].default)
         values = {**task_defaults(task), **values}
         return cls(**values)
@@ -434,6 +446,13 @@ def _check_value(f: dataclasses.Field, v: Any) -> None:
             raise ConfigError(f"{f.name}={v!r} out of range: must be {rng}")
         if hi is not None and v > hi:
             raise ConfigError(f"{f.name}={v!r} out of range: must be <= {hi}")
+    if f.name == "env_kwargs" and v:
+        try:
+            parsed = json.loads(v)
+        except ValueError as exc:
+            raise ConfigError(f"env_kwargs={v!r} is not valid JSON ({exc})") from None
+        if not isinstance(parsed, dict):
+            raise ConfigError(f"env_kwargs={v!r} must be a JSON object (keyword: value, ...)")
     if f.name == "env":
         try:
             task_entry(v)

@@ -92,11 +92,21 @@ def _gymnasium(env_id: str, extra: str):
     return gymnasium
 
 
+def quiet_import(name: str):
+    """``importlib.import_module(name)`` with whatever the import prints to stdout dropped:
+    gymnasium_robotics prints a note about its Adroit environments' versions on import, which
+    would otherwise land in front of the JSON that ``mmgail eval`` prints."""
+    import contextlib
+    import io
+    with contextlib.redirect_stdout(io.StringIO()):
+        return importlib.import_module(name)
+
+
 def _import_register(gymnasium, env_id: str, register: str | None, extra: str) -> None:
     if register is None:
         return
     try:
-        module = importlib.import_module(register)
+        module = quiet_import(register)
     except ModuleNotFoundError as exc:
         raise _missing(env_id, exc.name or register, extra) from None
     except Exception as exc:  # a broken install of the registering package
@@ -612,8 +622,10 @@ class GymVecEnv:
         """Current (last returned) observations, (num_envs, obs_dim) float32 (a copy)."""
         return self._obs.copy()
 
-    def reset(self, mask: np.ndarray | None = None) -> np.ndarray:
-        """Reset the envs where ``mask`` is True (all when None) and return all observations."""
+    def reset(self, mask: np.ndarray | None = None, seeds=None) -> np.ndarray:
+        """Reset the envs where ``mask`` is True (all when None) and return all observations.
+        ``seeds`` (one int per env reset) replaces the seeds drawn from ``rng``: evaluation starts
+        a rollout where a recorded episode started."""
         n = self.num_envs
         if mask is None:
             idx = np.arange(n)
@@ -622,8 +634,12 @@ class GymVecEnv:
             if mask.dtype != np.bool_ or mask.shape != (n,):
                 raise ValueError(f"mask must be a bool array of shape ({n},), got {mask.dtype} {mask.shape}")
             idx = np.flatnonzero(mask)
-        for i in idx:
-            seed = int(self.rng.integers(0, 2**31 - 1))
+        if seeds is not None:
+            seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+            if seeds.shape != idx.shape:
+                raise ValueError(f"seeds must hold one seed per env reset ({idx.size}), got {seeds.size}")
+        for k, i in enumerate(idx):
+            seed = int(seeds[k]) if seeds is not None else int(self.rng.integers(0, 2**31 - 1))
             obs, _info = self.envs[i].reset(seed=seed)
             self._obs[i] = self._flat(int(i), obs, "reset")
             self._steps[i] = 0

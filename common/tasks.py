@@ -65,8 +65,11 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
     TaskEntry(name="motion", module="motion", summary="walk and run on a learned pose manifold"),
     TaskEntry(name="maze3", module="maze3",
               summary="PointMaze (MuJoCo) with three corridors from start to goal; a waypoint expert per corridor",
-              defaults=(("corrective_coef", 0.0),),
-              why="The corrective term moves position histories; a Gymnasium observation is not one."),
+              defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 60),
+                        ("eval_samples", 120)),
+              why="The corrective term moves position histories; a Gymnasium observation is not one. 100 "
+                  "episodes a route record in ~10 s; evaluation steps the simulator, 60 held-out episodes and "
+                  "120 prior samples take about a minute."),
     TaskEntry(name="gym", module="gym", match="prefix",
               summary="any Gymnasium environment with a Box action, demonstrations from --demos (gym alone: the "
                       "environment the dataset records)",
@@ -78,6 +81,8 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
 
 TASK_NAMES: tuple[str, ...] = tuple(REGISTRY)
 DEFAULT_TASK = "circle"
+DEMOS_TASK = "gym"
+"""The task of a config that names ``demos`` and no ``env``: the environment the dataset records."""
 
 
 def task_entry(env: str) -> TaskEntry:

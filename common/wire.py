@@ -3,18 +3,18 @@
 This layout is a public contract between actor and learner processes, which may run different
 builds of the code. Change it only together with :data:`SCHEMA_VERSION`.
 
-Message layout (schema 1)
+Message layout (schema 2)
 -------------------------
 One message is one msgpack **map** with exactly these keys (all keys are msgpack str):
 
 ============  =========  ==========================================================
 key           type       meaning
 ============  =========  ==========================================================
-``schema``    int        :data:`SCHEMA_VERSION` (currently 1)
+``schema``    int        :data:`SCHEMA_VERSION` (currently 2)
 ``kind``      str        ``"rollout"``
 ``actor``     int        actor index, ``0 <= actor < num_actors``
 ``version``   int        policy version the rollout was generated with, ``>= 0``
-``arrays``    map        exactly the eight array fields of :class:`~common.trajectory.Rollout`
+``arrays``    map        exactly the ten array fields of :class:`~common.trajectory.Rollout`
 ============  =========  ==========================================================
 
 Every entry of ``arrays`` is a map with exactly the keys ``dtype`` (str, a numpy dtype string),
@@ -32,7 +32,12 @@ field                dtype     shape
 ``eps``              ``<f4``   (T, B, latent_dim)
 ``last_obs``         ``<f4``   (B, obs_dim)
 ``episode_lengths``  ``<i8``   (k,), k == number of true ``dones``
+``truncated``        ``|b1``   (T, B), bytes 0 or 1, true only where ``dones`` is
+``final_obs``        ``<f4``   (j, obs_dim), j == number of true ``truncated``
 ===================  ========  =========================
+
+Schema 2 added ``truncated`` and ``final_obs`` (episodes ended by a time limit, bootstrapped by
+the learner); a schema-1 message is refused as ``schema_version``.
 
 Decoding
 --------
@@ -55,10 +60,12 @@ the first one:
 5. ``types``: ``actor``/``version`` not int (bool does not count as int), ``arrays`` or one of its
    entries not a map, ``dtype`` not str, ``shape`` not a list of non-negative ints, ``data`` not
    bin, or any value decoded from a msgpack extension type (timestamps included).
-6. ``dtype``: a ``dtype`` string other than the fixed one, or a ``dones`` byte other than 0/1.
+6. ``dtype``: a ``dtype`` string other than the fixed one, or a ``dones`` or ``truncated`` byte
+   other than 0/1.
 7. ``shape``: ``len(data) != prod(shape) * itemsize``, wrong number of dimensions, shapes that
    disagree with each other or with the :class:`WireSpec`, T outside ``[1, max_horizon]``, B
-   outside ``[1, max_envs]``, or k different from the number of true ``dones``.
+   outside ``[1, max_envs]``, k different from the number of true ``dones``, a ``truncated``
+   step that ``dones`` does not mark, or j different from the number of true ``truncated``.
 8. ``nonfinite``: NaN or inf in a float array.
    ``implausible``: a finite value no rollout of the task can hold (observations far outside the
    task's region, absurd actions, log-probabilities or epsilons; bounds in :class:`WireSpec`).
@@ -86,7 +93,7 @@ __all__ = [
     "encode_rollout", "decode_rollout", "RejectCounter",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 KIND_ROLLOUT = "rollout"
 
 REJECT_REASONS = ("oversize", "garbage", "schema_version", "keys", "types", "dtype", "shape",
@@ -102,6 +109,8 @@ ARRAY_DTYPES: dict[str, str] = {
     "eps": "<f4",
     "last_obs": "<f4",
     "episode_lengths": "<i8",
+    "truncated": "|b1",
+    "final_obs": "<f4",
 }
 _FLOAT_FIELDS = tuple(k for k, v in ARRAY_DTYPES.items() if v == "<f4")
 _TOP_KEYS = frozenset(("schema", "kind", "actor", "version", "arrays"))
@@ -109,7 +118,7 @@ _ARRAY_KEYS = frozenset(ARRAY_DTYPES)
 _ENTRY_KEYS = frozenset(("dtype", "shape", "data"))
 
 # msgpack length limits for decoding. Strings are keys, the kind and dtype strings; arrays are
-# shapes (at most 3 dims); maps have at most 8 entries; bin is bounded by spec.max_bytes.
+# shapes (at most 3 dims); maps have at most 10 entries; bin is bounded by spec.max_bytes.
 _MAX_STR_LEN = 64
 _MAX_ARRAY_LEN = 8
 _MAX_MAP_LEN = 16
@@ -341,9 +350,10 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
         got = arrays[name]["dtype"]
         if got != want:
             raise WireError("dtype", f"arrays.{name}.dtype is {got!r}, expected {want!r}")
-    dones_bytes = np.frombuffer(arrays["dones"]["data"], dtype=np.uint8)
-    if dones_bytes.size and int(dones_bytes.max()) > 1:
-        raise WireError("dtype", "arrays.dones.data holds bytes other than 0 and 1")
+    for name in ("dones", "truncated"):
+        flag_bytes = np.frombuffer(arrays[name]["data"], dtype=np.uint8)
+        if flag_bytes.size and int(flag_bytes.max()) > 1:
+            raise WireError("dtype", f"arrays.{name}.data holds bytes other than 0 and 1")
 
     # 7. shape
     for name, want in ARRAY_DTYPES.items():
@@ -363,7 +373,7 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
     expect = {
         "obs": [T, B, spec.obs_dim], "actions": [T, B, spec.act_dim], "logp": [T, B],
         "dones": [T, B], "window_idx": [T, B], "eps": [T, B, spec.latent_dim],
-        "last_obs": [B, spec.obs_dim],
+        "last_obs": [B, spec.obs_dim], "truncated": [T, B],
     }
     for name, want_shape in expect.items():
         if arrays[name]["shape"] != want_shape:
@@ -371,6 +381,9 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
                                      f"expected {want_shape}")
     if len(arrays["episode_lengths"]["shape"]) != 1:
         raise WireError("shape", f"episode_lengths must be 1-D, got shape {arrays['episode_lengths']['shape']}")
+    final_shape = arrays["final_obs"]["shape"]
+    if len(final_shape) != 2 or final_shape[1] != spec.obs_dim:
+        raise WireError("shape", f"arrays.final_obs has shape {final_shape}, expected [j, {spec.obs_dim}]")
 
     # decode: copies in native byte order (writable, independent of buf)
     out: dict[str, np.ndarray] = {}
@@ -381,6 +394,11 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
     k, ended = out["episode_lengths"].shape[0], int(out["dones"].sum())
     if k != ended:
         raise WireError("shape", f"episode_lengths has {k} entries but dones marks {ended} episode ends")
+    if np.any(out["truncated"] & ~out["dones"]):
+        raise WireError("shape", "truncated marks a step that dones does not")
+    j, cut = out["final_obs"].shape[0], int(out["truncated"].sum())
+    if j != cut:
+        raise WireError("shape", f"final_obs has {j} rows but truncated marks {cut} steps")
 
     # 8. nonfinite
     for name in _FLOAT_FIELDS:
@@ -390,6 +408,7 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
     # 8b. implausible: finite, but outside what any rollout of this task can hold
     for name, lo, hi in (("obs", -spec.obs_abs_max, spec.obs_abs_max),
                          ("last_obs", -spec.obs_abs_max, spec.obs_abs_max),
+                         ("final_obs", -spec.obs_abs_max, spec.obs_abs_max),
                          ("actions", -spec.action_abs_max, spec.action_abs_max),
                          ("logp", spec.logp_min, spec.logp_max),
                          ("eps", -spec.eps_abs_max, spec.eps_abs_max)):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import pendulum_demos
 from learner.tools.cli import main
 
 TINY = ["--runtime", "inline", "--metrics-port", "-1", "--set", "demos_per_mode=4", "--set", "actors=2",
@@ -134,3 +135,86 @@ def test_bad_input_is_one_line_exit_2_and_changes_nothing(world, case, capsys):
     finally:
         if case == "eval: demo file changed":
             mine.write_bytes(original)
+
+
+# ---------------------------------------------------------------------------------------------
+# Gymnasium tasks and their demonstrations
+# ---------------------------------------------------------------------------------------------
+
+GYM_TINY = ["--runtime", "inline", "--metrics-port", "-1", "--set", "horizon=16", "--set", "compile=off",
+            "--set", "actors=2", "--set", "minibatch=16", "--set", "disc_minibatch=16", "--set", "sia_pairs=4",
+            "--set", "vae_windows=4", "--set", "mmd_windows=8"]
+NAN_ID = "MmgailBadInputNaN-v0"
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+@pytest.mark.parametrize("case", ["missing", "nan", "short", "empty", "spaces", "corrective", "discrete",
+                                  "unknown_id", "no_demos"])
+def test_bad_gym_inputs_end_with_one_line_and_write_nothing(case, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+    demos = pendulum_demos(tmp_path / "ok.npz", episodes=4, steps=10)
+    d = dict(np.load(demos))
+    env, extra = "gym:Pendulum-v1", []
+    if case == "missing":
+        path, want = "no-such-dataset-v0", "not found"
+    elif case == "nan":
+        d["observations"] = d["observations"].copy()
+        d["observations"][13, 1] = np.nan
+        path, want = tmp_path / "nan.npz", "non-finite"
+    elif case == "short":
+        d["lengths"] = np.array([2, 20, 11, 11])
+        path, want = tmp_path / "short.npz", "fewer than min_length"
+    elif case == "empty":
+        d = {"observations": np.zeros((0, 3)), "actions": np.zeros((0, 1)), "lengths": np.zeros(0, int)}
+        path, want = tmp_path / "empty.npz", "lengths"
+    elif case == "spaces":
+        env, path, want = "gym:MountainCarContinuous-v0", demos, "the environment"
+    elif case == "corrective":
+        path, extra, want = demos, ["--set", "corrective_coef=0.2"], "corrective_coef"
+    elif case == "discrete":
+        env, path, want = "gym:CartPole-v1", demos, "Discrete"
+    elif case == "unknown_id":
+        env, path, want = "gym:NoSuchEnvAtAll-v3", demos, "no such Gymnasium environment"
+    else:
+        path, want = None, "needs demonstrations"
+    if case in ("nan", "short", "empty"):
+        np.savez(path, **d)
+    run = tmp_path / "run"
+    argv = ["train", "--env", env, "--iterations", "1", "--out", str(run), *GYM_TINY, *extra]
+    if path is not None:
+        argv += ["--demos", str(path)]
+    assert main(argv) == 2
+    assert want in _one_line(capsys)
+    assert not run.exists()
+
+
+def test_an_environment_that_returns_nan_stops_training_with_one_line(tmp_path, capsys):
+    import gymnasium as gym
+
+    class NanAfterThree(gym.Env):
+        observation_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+        action_space = gym.spaces.Box(-2.0, 2.0, (1,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.t = 0
+            return np.zeros(3, np.float32), {}
+
+        def step(self, action):
+            self.t += 1
+            obs = np.full(3, np.nan if self.t >= 3 else 0.1, np.float32)
+            return obs, 0.0, False, False, {}
+    if NAN_ID not in gym.registry:
+        gym.register(NAN_ID, entry_point=NanAfterThree, max_episode_steps=20)
+    demos = pendulum_demos(tmp_path / "p.npz", episodes=4, steps=10)
+    run = tmp_path / "nan"
+    assert main(["train", "--env", f"gym:{NAN_ID}", "--demos", str(demos), "--iterations", "2", "--out", str(run),
+                 *GYM_TINY]) == 2
+    line = _one_line(capsys)
+    assert "non-finite observation" in line and NAN_ID in line
+    assert not list(run.glob("checkpoints/*.pt"))

@@ -521,3 +521,25 @@ def test_mmd2_near_zero_for_one_distribution_and_grows_with_shift():
     loss.backward()
     with torch.no_grad():
         assert float(mmd2(x - 0.5 * x.grad / x.grad.norm() * 16, yt)) < float(loss)
+
+
+def test_gae_bootstraps_time_limit_ends_with_the_final_value():
+    from learner.algo import losses
+    """A truncated end adds gamma * V(final observation) to that step's TD error and still stops
+    the advantage there: against a hand computation."""
+    g, lam = 0.9, 0.5
+    r = torch.tensor([[1.0], [2.0], [3.0]])
+    v = torch.tensor([[0.5], [0.25], [1.0]])
+    dones = torch.tensor([[False], [True], [False]])
+    last = torch.tensor([2.0])
+    cut = torch.tensor([[0.0], [4.0], [0.0]])       # step 1 ended by a time limit, V(final) = 4
+    adv, ret = losses.gae(r, v, dones, last, g, lam, cut)
+    d2 = 3.0 + g * 2.0 - 1.0
+    d1 = 2.0 + g * 4.0 - 0.25                         # bootstrapped, and no running term through it
+    d0 = 1.0 + g * 0.25 - 0.5
+    want = torch.tensor([[d0 + g * lam * d1], [d1], [d2]])
+    torch.testing.assert_close(adv, want, rtol=0, atol=1e-6)
+    torch.testing.assert_close(ret, want + v, rtol=0, atol=1e-6)
+    # without the final values the same end is terminal, as on the kinematic tasks
+    adv0, _ = losses.gae(r, v, dones, last, g, lam)
+    assert float(adv0[1, 0]) == pytest.approx(2.0 - 0.25)

@@ -105,7 +105,7 @@ def _bad_messages(oversize_bytes, spec_obs=10):
     nan = Rollout(**{**good.__dict__, "logp": np.full((32, 1), np.nan, np.float32)})
     unknown = Rollout(**{**good.__dict__, "actor": 99})
     shapes = Rollout(**{**good.__dict__, "obs": np.zeros((32, 1, 7), np.float32),
-                        "last_obs": np.zeros((1, 7), np.float32)})
+                        "last_obs": np.zeros((1, 7), np.float32), "final_obs": np.zeros((0, 7), np.float32)})
     def absurd(field, value, where):
         a = getattr(good, field).copy()
         a[where] = value                 # finite, passes every schema check, would turn an update to NaN

@@ -373,3 +373,22 @@ def test_precision_by_mode_hand_made():
         scores.precision_by_mode(modes, mse, 0.0, 3)
     with pytest.raises(ValueError, match="range"):
         scores.precision_by_mode(modes, mse, 1e-3, 2)
+
+
+def test_path_distance_against_a_naive_double_loop():
+    from learner.eval.scores import path_distance
+    rng = np.random.default_rng(4)
+    a, b = rng.standard_normal((7, 2)), rng.standard_normal((11, 2))
+
+    def one_way(p, q):
+        return sum(min(float(np.hypot(*(x - y))) for y in q) for x in p) / len(p)
+    assert path_distance(a, b) == pytest.approx(max(one_way(a, b), one_way(b, a)), rel=1e-12)
+    assert path_distance(a, b) == pytest.approx(path_distance(b, a), rel=1e-12)
+    # the same path travelled at another speed, and NaN padding, cost nothing
+    line = np.linspace([0.0, 0.0], [1.0, 0.0], 5)
+    slow = np.concatenate([np.repeat(line, 2, axis=0), np.full((3, 2), np.nan)])
+    assert path_distance(line, slow) == 0.0
+    # a parallel path 0.25 away
+    assert path_distance(line, line + [0.0, 0.25]) == pytest.approx(0.25)
+    with pytest.raises(ValueError):
+        path_distance(np.full((3, 2), np.nan), line)

@@ -24,6 +24,8 @@ def make_rollout(seed: int = 0, actor: int = 2, version: int = 6) -> Rollout:
     rng = np.random.default_rng(seed)
     dones = np.zeros((T, B), bool)
     dones[1, 0] = dones[4, 2] = dones[3, 1] = True
+    truncated = np.zeros((T, B), bool)
+    truncated[4, 2] = truncated[3, 1] = True     # two of the three ends by a time limit
     return Rollout(
         actor=actor, version=version,
         obs=rng.standard_normal((T, B, OD)).astype(np.float32),
@@ -34,6 +36,7 @@ def make_rollout(seed: int = 0, actor: int = 2, version: int = 6) -> Rollout:
         eps=rng.standard_normal((T, B, LD)).astype(np.float32),
         last_obs=rng.standard_normal((B, OD)).astype(np.float32),
         episode_lengths=np.array([2, 17, 5], dtype=np.int64),
+        truncated=truncated, final_obs=rng.standard_normal((2, OD)).astype(np.float32),
     )
 
 
@@ -84,10 +87,11 @@ def test_round_trip_exact():
 def test_layout_is_the_documented_contract():
     msg = as_dict()
     assert set(msg) == {"schema", "kind", "actor", "version", "arrays"}
-    assert msg["schema"] == SCHEMA_VERSION == 1 and msg["kind"] == "rollout"
+    assert msg["schema"] == SCHEMA_VERSION == 2 and msg["kind"] == "rollout"
     expected = {"obs": ("<f4", [T, B, OD]), "actions": ("<f4", [T, B, AD]), "logp": ("<f4", [T, B]),
                 "dones": ("|b1", [T, B]), "window_idx": ("<i8", [T, B]), "eps": ("<f4", [T, B, LD]),
-                "last_obs": ("<f4", [B, OD]), "episode_lengths": ("<i8", [3])}
+                "last_obs": ("<f4", [B, OD]), "episode_lengths": ("<i8", [3]), "truncated": ("|b1", [T, B]),
+                "final_obs": ("<f4", [2, OD])}
     assert set(msg["arrays"]) == set(expected)
     r = make_rollout()
     for name, (dt, shape) in expected.items():
@@ -124,8 +128,28 @@ def test_encode_refuses_unrepresentable_fields():
 
 # ---------------------------------------------------------------------------- one test per reason
 
-def _schema_2():
-    m = as_dict(); m["schema"] = 2; return pack(m)
+def _schema_1():     # the layout before truncated/final_obs
+    m = as_dict(); m["schema"] = 1; return pack(m)
+
+
+def _truncated_not_done():
+    tr = make_rollout().truncated.copy(); tr[0, 0] = True
+    m = set_array(as_dict(), "truncated", tr)
+    return pack(set_array(m, "final_obs", np.zeros((3, OD), np.float32)))
+
+
+def _final_obs_rows():
+    return pack(set_array(as_dict(), "final_obs", np.zeros((1, OD), np.float32)))
+
+
+def _final_obs_nan():
+    f = make_rollout().final_obs.copy(); f[1, 3] = np.nan
+    return pack(set_array(as_dict(), "final_obs", f))
+
+
+def _truncated_byte_2():
+    m = as_dict(); data = bytearray(m["arrays"]["truncated"]["data"]); data[0] = 2
+    m["arrays"]["truncated"]["data"] = bytes(data); return pack(m)
 
 
 def _extra_key():
@@ -184,7 +208,11 @@ CASES = {
     "truncated": (lambda: encode_rollout(make_rollout())[:-7], "garbage"),
     "top level list": (lambda: pack([1, 2, 3]), "garbage"),
     "trailing bytes": (lambda: encode_rollout(make_rollout()) + b"\x00", "garbage"),
-    "wrong schema": (_schema_2, "schema_version"),
+    "wrong schema": (_schema_1, "schema_version"),
+    "truncated where not done": (_truncated_not_done, "shape"),
+    "final_obs rows != truncated": (_final_obs_rows, "shape"),
+    "nan in final_obs": (_final_obs_nan, "nonfinite"),
+    "truncated byte 2": (_truncated_byte_2, "dtype"),
     "extra key": (_extra_key, "keys"),
     "bool actor": (_bool_actor, "types"),
     "float64 obs": (_float64_obs, "dtype"),

@@ -116,6 +116,8 @@ class RolloutBatch:
     eps: torch.Tensor            # (N, latent)
     prior: torch.Tensor | None   # (N,) bool: rows of prior-coded episodes (z = eps); None when there are none
     last_obs: torch.Tensor       # (B, obs_dim)
+    truncated: torch.Tensor | None   # (T, B) bool: ends by a time limit; None when there are none
+    final_obs: torch.Tensor | None   # (j, obs_dim) their final observations, in (t, b) order
     episode_lengths: np.ndarray
     window: int
     _obs_np: np.ndarray
@@ -143,6 +145,16 @@ class RolloutBatch:
         eff_np = spec.effective_action(act_np.reshape(N, -1)).astype(np.float32)
         win = cat("window_idx").reshape(N)
         prior = win == PRIOR_WINDOW
+        trunc_np = cat("truncated")
+        final = None
+        if trunc_np.any():   # each actor's rows are in its own (t, b) order: put them in the batch's
+            rows, col0 = [], 0
+            for r in rollouts:
+                t, b_local = np.nonzero(r.truncated)
+                rows.append(t * B + col0 + b_local)
+                col0 += r.truncated.shape[1]
+            order = np.argsort(np.concatenate(rows), kind="stable")
+            final = torch.from_numpy(np.concatenate([r.final_obs for r in rollouts])[order])
         return cls(T=T, B=B, obs=torch.from_numpy(obs_np.reshape(N, -1)),
                    actions=torch.from_numpy(act_np.reshape(N, -1)), eff_actions=torch.from_numpy(eff_np),
                    logp_old=torch.from_numpy(cat("logp").reshape(N)), dones=torch.from_numpy(dones_np),
@@ -150,6 +162,7 @@ class RolloutBatch:
                    eps=torch.from_numpy(cat("eps").reshape(N, -1)),
                    prior=torch.from_numpy(prior) if prior.any() else None,
                    last_obs=torch.from_numpy(np.concatenate([r.last_obs for r in rollouts], axis=0)),
+                   truncated=torch.from_numpy(trunc_np) if final is not None else None, final_obs=final,
                    episode_lengths=np.concatenate([r.episode_lengths for r in rollouts]), window=expert.window,
                    _obs_np=obs_np, _eff_np=eff_np, _dones_np=dones_np)
 
@@ -338,8 +351,12 @@ class Learner:
             rewards = rewards.view(b.T, b.B)
             values = self.nets.value(b.obs, z).view(b.T, b.B)
             last_values = self.nets.value(b.last_obs, z.view(b.T, b.B, -1)[-1])
+            cut_values = None
+            if b.truncated is not None:     # V(final observation) where a time limit ended the episode
+                cut_values = torch.zeros(b.T, b.B)
+                cut_values[b.truncated] = self.nets.value(b.final_obs, z.view(b.T, b.B, -1)[b.truncated])
             adv, returns = losses.gae(rewards * self.cfg.reward_scale, values, b.dones, last_values,
-                                      self.cfg.gamma, self.cfg.gae_lambda)
+                                      self.cfg.gamma, self.cfg.gae_lambda, cut_values)
         # 3. discriminator; 4. policy + encoder (and value) ----------------------------------------
         lr_frac = self._anneal_step_sizes()
         skipped_before = self.skipped_steps

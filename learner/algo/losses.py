@@ -28,12 +28,15 @@ def gaussian_entropy(log_std: torch.Tensor) -> torch.Tensor:
 
 
 def gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, last_values: torch.Tensor,
-        gamma: float, lam: float) -> tuple[torch.Tensor, torch.Tensor]:
+        gamma: float, lam: float, truncated_values: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Generalized advantage estimation over a (T, B) rollout.
 
-    ``dones[t]`` is true when the episode ENDED with step t (no bootstrap through it; the next
-    row starts a new episode). ``last_values`` (B,) is V of the state after the last step,
-    used where the rollout was cut off mid-episode. Returns (advantages, returns), both (T, B).
+    ``dones[t]`` is true when the episode ENDED with step t (the next row starts a new episode;
+    the advantage does not run on through it). ``last_values`` (B,) is V of the state after the
+    last step, used where the rollout was cut off mid-episode. ``truncated_values`` (T, B), where
+    given, is V of the final observation at the steps a time limit ended (0 elsewhere): such a
+    step's TD error is ``r + gamma * V(final) - V(s)`` instead of ``r - V(s)``. Returns
+    (advantages, returns), both (T, B).
     """
     if rewards.shape != values.shape or rewards.shape != dones.shape:
         raise ValueError(f"shape mismatch: rewards {tuple(rewards.shape)}, values {tuple(values.shape)}, "
@@ -45,6 +48,8 @@ def gae(rewards: torch.Tensor, values: torch.Tensor, dones: torch.Tensor, last_v
     running = torch.zeros_like(last_values)
     for t in range(T - 1, -1, -1):
         delta = rewards[t] + gamma * next_value * notdone[t] - values[t]
+        if truncated_values is not None:
+            delta = delta + gamma * truncated_values[t]
         running = delta + gamma * lam * notdone[t] * running
         adv[t] = running
         next_value = values[t]

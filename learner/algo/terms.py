@@ -192,6 +192,8 @@ class CorrectiveTerm:
 
     def __init__(self, cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> None:
         self.weight, self.scale, self.drift = cfg.corrective_coef, cfg.corrective_scale, cfg.corrective_drift
+        if self.weight == 0:    # off, and dropped by make_terms: a spec without position histories has no moves
+            return
         self.windows, self.steps, self.latent = cfg.corrective_windows, cfg.corrective_steps, cfg.latent_dim
         self.dim, self.history = spec.dim, spec.history
         self.rule, self.max_action = spec.action_rule, spec.max_action

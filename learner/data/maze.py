@@ -301,7 +301,9 @@ class Episode:
 def _import_gym():
     try:
         import gymnasium
-        import gymnasium_robotics
+
+        from common.gym_env import quiet_import
+        gymnasium_robotics = quiet_import("gymnasium_robotics")
     except ImportError as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise DemoFileError(

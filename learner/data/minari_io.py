@@ -33,7 +33,6 @@ gymnasium, minari and h5py are imported inside the functions; a missing one is a
 
 from __future__ import annotations
 
-import importlib
 import json
 import math
 import numbers
@@ -87,8 +86,9 @@ def _exc_text(exc: BaseException) -> str:
 
 
 def _import(module: str, what: str):
+    from common.gym_env import quiet_import
     try:
-        return importlib.import_module(module)
+        return quiet_import(module)
     except ImportError as exc:
         raise DemoFileError(
             f"{what} needs the package '{module.split('.')[0]}' ({_exc_text(exc)}); {_EXTRA_HINT}"
@@ -506,6 +506,18 @@ def _fsync_tree(directory: Path) -> None:
         fsync_dir(Path(dirpath))
 
 
+def check_new_dataset_id(dataset_id: str) -> Path:
+    """Where a new local dataset ``dataset_id`` would go; a one-line DemoFileError when the id is
+    malformed or taken (nothing is written)."""
+    where = f"minari dataset '{dataset_id}'"
+    if not isinstance(dataset_id, str) or not _valid_dataset_id(dataset_id):
+        raise DemoFileError(f"{where}: malformed dataset id, expected (namespace/)name-vN, e.g. 'mmgail/maze3-v0'")
+    target = datasets_root() / dataset_id
+    if os.path.lexists(target):
+        raise DemoFileError(f"{where}: already exists at {target}; refusing to overwrite it (pick a new version -vN)")
+    return target
+
+
 def write_minari(
     dataset_id: str,
     episodes: Sequence,
@@ -556,10 +568,8 @@ def write_minari(
     if len(episodes) == 0:
         raise DemoFileError(f"{where}: no episodes to write")
 
+    target = check_new_dataset_id(dataset_id)
     root = datasets_root()
-    target = root / dataset_id
-    if os.path.lexists(target):
-        raise DemoFileError(f"{where}: already exists at {target}; refusing to overwrite it (pick a new version -vN)")
 
     if register is not None:
         module = _import(register, f"writing {where} (register={register!r})")

@@ -41,6 +41,21 @@ class Task:
     gym: object | None = None   # learner.data.tasks.gym.GymTaskInfo of a Gymnasium task
 
 
+def heldout_split(n: int, cfg: TrainConfig, source: str, what: str = "episodes") -> tuple[np.ndarray, np.ndarray]:
+    """(training, held-out) indices of ``n`` demonstrations: ``heldout_fraction`` of them (at
+    least one when > 0) drawn by the run seed, both sorted; with none held out, the held-out set
+    is the training set."""
+    n_held = int(round(cfg.heldout_fraction * n))
+    if cfg.heldout_fraction > 0:
+        n_held = max(1, n_held)
+    if n - n_held < 2:
+        raise ConfigError(f"{source}: {n} {what} leave fewer than 2 for training after holding out "
+                          f"{n_held} (heldout_fraction={cfg.heldout_fraction})")
+    perm = np.random.default_rng([cfg.seed, 99]).permutation(n)
+    train = np.sort(perm[n_held:])
+    return train, (np.sort(perm[:n_held]) if n_held else train)
+
+
 def task_module(env: str) -> ModuleType:
     """The module that implements the task ``env`` selects (ConfigError if none does)."""
     try:

@@ -195,6 +195,10 @@ def _window_choice(arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Genera
 
 def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: int | None = None,
                  seed: int = 0, figures_dir: Path | None = None, log=print) -> dict:
+    if run.task.gym is not None:
+        from learner.eval.gym_eval import evaluate_gym
+        return evaluate_gym(run, trajectories=trajectories, samples=samples, seed=seed, figures_dir=figures_dir,
+                            log=log)
     cfg, task, nets, spec = run.cfg, run.task, run.nets, run.task.spec
     rng = np.random.default_rng([seed, 2024])
     n_gt = min(trajectories or cfg.eval_trajectories, task.heldout.num_trajectories)
@@ -439,6 +443,11 @@ def start_point(run: LoadedRun, *, point=None, demo: int | None = None) -> np.nd
     spec = run.task.spec
     if point is not None and demo is not None:
         raise ValueError("give --start or --start-demo, not both")
+    if run.task.gym is not None:
+        if point is not None or demo is not None:
+            raise ValueError(f"--start / --start-demo: on {run.cfg.env} an episode starts where the environment "
+                             "resets it (from the seed)")
+        return None
     if demo is not None:
         n = run.task.train.num_trajectories
         if not 0 <= demo < n:
@@ -461,6 +470,9 @@ def generate(run: LoadedRun, z: np.ndarray, *, steps: int | None, out_npz: Path,
              seed: int = 0, start: np.ndarray | None = None) -> dict:
     """Roll out the policy mean (``eval_deterministic``) with each code from ``start`` (default:
     :func:`start_point`); writes positions and codes (.npz) and a plot (.png)."""
+    if run.task.gym is not None:
+        from learner.eval.gym_eval import generate_gym
+        return generate_gym(run, z, steps=steps, out_npz=out_npz, out_png=out_png, seed=seed)
     spec = run.task.spec
     steps = steps or spec.max_steps
     # the training horizon only bounds training episodes; generation may run longer (the

@@ -420,3 +420,28 @@ def plot_generated(
         else:
             handles = [Line2D([], [], color=_colour(i), lw=1.6, label=lab) for lab, i in order.items()]
             ax.legend(handles=handles, loc="best", fontsize=8, framealpha=0.8)
+
+
+def plot_paths(path, paths: Sequence[np.ndarray], labels, mode_names, background: Callable | None, title: str) -> None:
+    """Paths (their first two position dimensions; NaN rows skipped) coloured by mode label
+    (-1 or a negative label: grey, "none"), over ``background(ax)`` where the task draws one (the
+    maze's walls)."""
+    t = [np.asarray(p, dtype=np.float64) for p in paths]
+    labels = None if labels is None else np.asarray(labels, dtype=np.int64)
+    with new_figure(path, figsize=(5.6, 5.6)) as (fig, ax):
+        if background is not None:
+            background(ax)
+        alpha = 0.8 if len(t) <= 50 else 0.45
+        for i, p in enumerate(t):
+            p = p[np.all(np.isfinite(p), axis=1)]
+            m = -1 if labels is None else int(labels[i])
+            ax.plot(p[:, 0], p[:, 1] if p.shape[1] > 1 else np.zeros(len(p)),
+                    color=_colour(m) if m >= 0 else "0.4", lw=0.8, alpha=alpha)
+        if labels is not None:
+            names = list(mode_names or [])
+            handles = [Line2D([], [], color=_colour(m), lw=1.6, label=f"{_mode_name(names, m)} ({int(np.sum(labels == m))})")
+                       for m in range(max(len(names), int(labels.max(initial=-1)) + 1))]
+            if np.any(labels < 0):
+                handles.append(Line2D([], [], color="0.4", lw=1.6, label=f"none ({int(np.sum(labels < 0))})"))
+            ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.8)
+        ax.set_title(title, fontsize=9)

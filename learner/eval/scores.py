@@ -474,6 +474,23 @@ def mode_coverage(sample_modes, num_modes: int) -> list[float]:
 # ---------------------------------------------------------------------------
 
 
+def path_distance(a, b) -> float:
+    """Symmetric mean nearest-point distance between two paths (T_a, d) and (T_b, d): the mean,
+    over the points of each path, of the euclidean distance to the nearest point of the other,
+    the larger of the two means. It ignores timing (a slower pass along the same path is at 0)
+    and NaN rows (padding after an episode's end)."""
+    pa = np.asarray(a, dtype=np.float64)
+    pb = np.asarray(b, dtype=np.float64)
+    if pa.ndim != 2 or pb.ndim != 2 or pa.shape[1] != pb.shape[1]:
+        raise ValueError(f"paths must be (T, d) with the same d, got shapes {pa.shape} and {pb.shape}")
+    pa = pa[np.all(np.isfinite(pa), axis=1)]
+    pb = pb[np.all(np.isfinite(pb), axis=1)]
+    if not len(pa) or not len(pb):
+        raise ValueError("path_distance: a path has no finite point")
+    d = np.sqrt(((pa[:, None, :] - pb[None, :, :]) ** 2).sum(-1))
+    return float(max(d.min(axis=1).mean(), d.min(axis=0).mean()))
+
+
 def silhouette(points, labels) -> float:
     """Mean silhouette coefficient with euclidean distances (exact, O(n^2)).
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 
 from common.config import TrainConfig
+from common.gym_env import GymEnvError
 from learner.runtime.telemetry import Telemetry
 
 # failed calls in a row after which an actor is given up and replaced, whatever Ray's restart
@@ -66,6 +67,9 @@ class Fleet:
                 self._failed(i, f"actor {i} died ({type(exc).__name__})")
                 failed.append(i)
             except self.ray.exceptions.RayTaskError as exc:
+                cause = getattr(exc, "cause", None)
+                if isinstance(cause, GymEnvError):     # the environment itself is broken: stop, say why
+                    raise GymEnvError(f"actor {i}: {cause}") from None
                 self.log(f"warning: actor {i} rollout raised: {exc}")
                 failed.append(i)
         now = time.monotonic()

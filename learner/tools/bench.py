@@ -8,7 +8,10 @@
   minibatch), policy and value only - no discriminator, no encoder, z from the prior, reward 0
   (it measures speed, not learning). Env steps/s end to end (rollout + update).
 - ``e2e``: end-to-end env steps/s of the Ray runtime in local mode, sync and async, for each actor
-  count, plus the peak RSS of the whole process tree (learner, raylet, GCS, actors).
+  count, plus the peak RSS of the whole process tree (learner, raylet, GCS, actors), and per run
+  whether the learner or the environment was the bottleneck. On a Gymnasium task also
+  ``env_alone``: the environment alone, random actions, in 1 process and in ``ray_num_cpus``
+  processes at once (the cores the actors get), and each run's share of the latter.
 """
 
 from __future__ import annotations
@@ -236,6 +239,39 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
             "note": "single process, policy+value PPO only (no discriminator/encoder), reward 0"}
 
 
+def _env_alone_worker(spec, num_envs: int, seconds: float, seed: int, out) -> None:
+    import numpy as np
+    rng = np.random.default_rng(seed)
+    env = spec.make_vec_env(num_envs, rng)
+    low, high = np.asarray(spec.act_low), np.asarray(spec.act_high)
+    steps, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        _, done = env.step(rng.uniform(low, high, size=(num_envs, len(low))))
+        if done.any():
+            env.reset(mask=done)
+        steps += num_envs
+    out.put(steps / (time.perf_counter() - t0))
+
+
+def bench_env_alone(cfg: TrainConfig, seconds: float, processes: int) -> dict:
+    """Steps/s of the environment alone (uniform random actions, ``envs_per_actor`` envs a process)
+    in ``processes`` processes at once: what the cores can step with no policy and no learner."""
+    import multiprocessing as mp
+    from learner.data.task import load_task
+    spec = load_task(cfg, log=lambda m: None).spec
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    procs = [ctx.Process(target=_env_alone_worker, args=(spec, cfg.envs_per_actor, seconds, i, q))
+             for i in range(processes)]
+    for p in procs:
+        p.start()
+    rates = [q.get(timeout=seconds + 120) for _ in procs]
+    for p in procs:
+        p.join()
+    return {"processes": processes, "envs_per_process": cfg.envs_per_actor, "steps_per_s": sum(rates),
+            "per_process": rates}
+
+
 def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path, *,
               modes: tuple[str, ...] = ("sync", "pipelined", "async"), envs: list[int] | None = None) -> dict:
     """End-to-end env steps/s of the Ray runtime in local mode for each mode and actor count (and
@@ -265,6 +301,8 @@ def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_ro
             ray.shutdown()
     for key, r in out["runs"].items():
         out[f"{key}_env_steps_per_s"] = r["env_steps_per_s"]
+        # pipelined/async: the learner waits for rollouts only when the actors cannot keep up
+        r["bottleneck"] = "learner" if r["rollout_wait_s"] < 0.25 * r["update_s"] else "environment (actors)"
     default = f"{cfg.mode}_8x{cfg.envs_per_actor}"
     if default in out["runs"]:
         out["default_mode"] = cfg.mode
@@ -309,7 +347,17 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
         result["ppo"] = bench_ppo(cfg, seconds)
     if "e2e" in what:
         result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root, modes=modes, envs=envs)
+        if _steps_a_simulator(cfg):
+            alone = {n: bench_env_alone(cfg, seconds, n) for n in sorted({1, cfg.ray_num_cpus})}
+            result["env_alone"] = alone
+            cores = alone[cfg.ray_num_cpus]["steps_per_s"]
+            result["e2e"]["share_of_env_alone"] = {k: r["env_steps_per_s"] / cores for k, r in result["e2e"]["runs"].items()}
     return result
+
+
+def _steps_a_simulator(cfg: TrainConfig) -> bool:
+    from learner.data.task import load_task
+    return getattr(load_task(cfg, log=lambda m: None).spec, "kind", "") == "gymnasium"
 
 
 def main_bench(args) -> int:

@@ -21,6 +21,7 @@ class UserError(Exception):
 
 def _user_errors() -> tuple[type[BaseException], ...]:
     from common.demos import DemoFileError
+    from common.gym_env import GymEnvError
     from common.motion_data import MotionDataError
     from learner.data.checkpoint import CheckpointError
     from learner.data.manifold import ManifoldError
@@ -28,7 +29,7 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from learner.runtime.session import RunDirError
     from learner.runtime.stream import StreamError
     return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, RayRuntimeError, StreamError,
-            MotionDataError, ManifoldError, FileNotFoundError)
+            MotionDataError, ManifoldError, GymEnvError, FileNotFoundError)
 
 
 MAX_CODE = 1e6
@@ -63,6 +64,7 @@ def _positive(flag: str, value: int | None) -> None:
 def cmd_train(args) -> int:
     if args.resume:
         conflicting = [flag for flag, given in (("--config", args.config), ("--env", args.env), ("--seed", args.seed),
+                                                ("--demos", args.demos),
                                                 ("--model", args.model), ("--out", args.out),
                                                 ("--no-manifold", args.no_manifold or None)) if given is not None]
         if conflicting:
@@ -75,7 +77,7 @@ def cmd_train(args) -> int:
         cfg = TrainConfig.load(cfg_file, args.set, iterations=args.iterations, runtime=args.runtime,
                                actors=args.actors, metrics_port=args.metrics_port, mode=args.mode)
     else:
-        cfg = TrainConfig.load(args.config, args.set, env=args.env, iterations=args.iterations,
+        cfg = TrainConfig.load(args.config, args.set, env=args.env, demos=args.demos, iterations=args.iterations,
                                seed=args.seed, runtime=args.runtime, actors=args.actors,
                                metrics_port=args.metrics_port, mode=args.mode,
                                motion_manifold=False if args.no_manifold else None, model=args.model)
@@ -187,14 +189,52 @@ def cmd_reproduce(args) -> int:
 def cmd_demos(args) -> int:
     from common.demos import save_demos
     from learner.data.task import generate_experts, task_module
-    if not hasattr(task_module(args.env), "expert_actions"):
-        raise UserError(f"--env {args.env!r}: has no scripted experts to record")
-    if args.per_mode < 1:
-        raise UserError(f"--per-mode {args.per_mode}: must be >= 1")
+    mod = task_module(args.env)
+    per_mode = TrainConfig.load(env=args.env).demos_per_mode if args.per_mode is None else args.per_mode
+    if per_mode < 1:
+        raise UserError(f"--per-mode {per_mode}: must be >= 1")
+    if hasattr(mod, "record_episodes"):
+        return _record_gym_demos(mod, args, per_mode)
+    if not hasattr(mod, "expert_actions"):
+        raise UserError(f"--env {args.env!r}: has no built-in expert to record (tasks with one: circle, traffic, maze3)")
+    if args.expert is not None:
+        raise UserError(f"--expert: {args.env} has one expert per mode, chosen by the mode")
+    args.per_mode = per_mode
     es = generate_experts(args.env, args.per_mode, args.seed)
     save_demos(es, args.out)
     print(json.dumps({"out": str(args.out), "env": args.env, "trajectories": es.num_trajectories,
                       "per_mode": args.per_mode, "seed": args.seed, "digest": es.digest()}, indent=2))
+    return 0
+
+
+def _record_gym_demos(mod, args, per_mode: int) -> int:
+    import os
+    """A Gymnasium task's scripted expert, recorded into a Minari dataset (``--out`` an id) or an
+    .npz (``--out`` ending in .npz); the route of each episode goes into its metadata."""
+    from learner.data.tasks.gym import save_npz
+    expert = args.expert or mod.EXPERTS[0]
+    out = str(args.out)
+    if not out.endswith(".npz"):      # refuse an existing dataset before recording anything
+        from learner.data.minari_io import check_new_dataset_id
+        check_new_dataset_id(out)
+    elif os.path.exists(out):
+        raise UserError(f"--out {out} exists; choose another path (nothing was written)")
+    spec = mod.spec()
+    episodes = mod.record_episodes(per_mode, args.seed, spec.max_steps, expert)
+    if out.endswith(".npz"):
+        save_npz(mod.from_episodes(episodes, out), out)
+        where = out
+    else:
+        from learner.data.minari_io import write_minari
+        where = str(write_minari(out, episodes, env_id=spec.env_id, env_kwargs=spec.kwargs,
+                                 max_episode_steps=spec.max_steps, mode_names=mod.MODE_NAMES,
+                                 algorithm_name=f"mmgail {args.env} {expert} expert",
+                                 description=f"{args.env}: {per_mode} episodes per mode of the {expert} expert "
+                                             f"(seed {args.seed}); the mode of each episode is in its metadata",
+                                 register=spec.register))
+    print(json.dumps({"out": out, "path": where, "env": args.env, "expert": expert, "episodes": len(episodes),
+                      "per_mode": per_mode, "seed": args.seed,
+                      "steps": int(sum(e.length for e in episodes))}, indent=2))
     return 0
 
 
@@ -206,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
                        epilog="config keys (--set key=value or in FILE.toml):\n" + describe_keys())
     t.add_argument("--config", metavar="FILE.toml", help="TOML file with config keys")
     t.add_argument("--env", help=f"{describe_choices()} (default: circle)")
+    t.add_argument("--demos", metavar="DATASET",
+                   help="demonstrations of a Gymnasium task: a local Minari dataset id or directory, or an .npz "
+                   "(observations, actions, lengths); alone, the environment is the one the dataset records")
     t.add_argument("--model", choices=MODEL_NAMES,
                    help="model to train (default: ours); see the config key 'model'")
     t.add_argument("--no-manifold", action="store_true",
@@ -284,10 +327,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="config for every model, e.g. iterations=500 or bc_iterations=20000")
     r.set_defaults(func=cmd_reproduce)
 
-    d = sub.add_parser("demos", help="write a built-in task's expert demonstrations to .npz")
+    d = sub.add_parser("demos", help="record a built-in task's expert demonstrations: an .npz, or a Minari dataset "
+                       "for a Gymnasium task (--out DATASET_ID)")
     d.add_argument("--env", default=DEFAULT_TASK)
-    d.add_argument("--out", default="demos.npz")
-    d.add_argument("--per-mode", type=int, default=1024)
+    d.add_argument("--expert", help="which of the task's experts (maze3: waypoint)")
+    d.add_argument("--out", default="demos.npz", help="an .npz path, or (Gymnasium tasks) a Minari dataset id "
+                   "such as maze3-waypoint-v0, written under MINARI_DATASETS_PATH")
+    d.add_argument("--per-mode", type=int, help="episodes per mode (default: the task's demos_per_mode)")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=cmd_demos)
     return p

@@ -76,7 +76,10 @@ def summarize(env: str, runs: dict[str, list[dict]]) -> dict:
         s, ssd = _mean_sd([x.get("s_mse_x1e3") for x in rs])
         cov, covsd = _mean_sd([x.get("min_mode_share") for x in rs])
         sil, silsd = _mean_sd([x.get("silhouette") for x in rs])
-        summary[model] = {"seeds": len(rs), "r_mse_x1e3": r, "r_mse_x1e3_sd": rsd, "s_mse_x1e3": s,
+        prec, precsd = _mean_sd([x.get("precision") for x in rs])
+        succ, succsd = _mean_sd([x.get("success") for x in rs])
+        summary[model] = {"precision": prec, "precision_sd": precsd, "success": succ, "success_sd": succsd,
+                          "seeds": len(rs), "r_mse_x1e3": r, "r_mse_x1e3_sd": rsd, "s_mse_x1e3": s,
                           "s_mse_x1e3_sd": ssd, "min_mode_share": cov, "min_mode_share_sd": covsd,
                           "silhouette": sil, "silhouette_sd": silsd,
                           "model_size_mb": rs[0].get("model_size_mb") if rs else None,
@@ -117,6 +120,15 @@ def markdown_tables(results: dict) -> str:
             lines.append(f"| {LABELS[m]} | {_fmt(s['s_mse_x1e3'], s['s_mse_x1e3_sd'])} | "
                          f"{_paper(s['paper_s_mse_x1e3'])} | {_fmt(s['min_mode_share'], s['min_mode_share_sd'], 2)} | "
                          f"{size} | {_paper(s['paper_model_size_mb'])} |")
+    if any(summ[m].get("success") is not None for m in summ):     # tasks that step a simulator
+        lines += ["", f"### {env}: prior samples in the environment, mean ± sd over {n} seed(s)", "",
+                  "| Model | precision | success | smallest mode share |", "|---|---|---|---|"]
+        for m in MODELS:
+            if m in summ:
+                s = summ[m]
+                lines.append(f"| {LABELS[m]} | {_fmt(s['precision'], s['precision_sd'], 2)} | "
+                             f"{_fmt(s['success'], s['success_sd'], 2)} | "
+                             f"{_fmt(s['min_mode_share'], s['min_mode_share_sd'], 2)} |")
     return "\n".join(lines) + "\n"
 
 
@@ -165,13 +177,15 @@ def reproduce(*, env: str, seeds: int, out: Path, sets: list[str], runtime: str 
     results = {"env": env, "seeds": seeds, "settings": sets, "models": list(models),
                "runs": {m: [{k: r.get(k) for k in ("iteration", "r_mse_x1e3", "s_mse_x1e3", "model_size_mb",
                                                     "mode_coverage", "min_mode_share", "silhouette",
+                                                    "precision", "success",
                                                     "train_seconds", "checkpoint")} for r in rs]
                         for m, rs in runs.items()},
                "summary": summarize(env, runs)}
     atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
     atomic_write_text(out / "tables.md", markdown_tables(results))
     figs = [panels(out / "fig5_panels.png", seed0_dirs, "fig5_reconstruction.png", f"{env}: reconstructions"),
-            panels(out / "fig7_panels.png", seed0_dirs, "fig7_interpolation.png", f"{env}: interpolation")]
+            panels(out / "fig7_panels.png", seed0_dirs, "fig7_interpolation.png", f"{env}: interpolation"),
+            panels(out / "prior_samples_panels.png", seed0_dirs, "fig_prior_samples.png", f"{env}: prior samples")]
     results["figures"] = [str(f) for f in figs if f is not None]
     log(f"reproduce {env}: results in {out / 'results.json'}, tables in {out / 'tables.md'}")
     return results

@@ -1,0 +1,265 @@
+"""Evaluation and generation on Gymnasium tasks: the policy rolled out in the real environment.
+
+Positions are the task's (``GymSpec.positions``: on maze3 the point's x, y; the whole observation
+where a task defines none), normalized per dimension by the min/max of the TRAINING
+demonstrations for the MSE scores, as on the kinematic tasks.
+
+- Prior samples: ``eval_samples`` codes z ~ N(0, I), each rolled out from a fresh reset (seeds
+  from the evaluation seed). Per sample: its mode (the task's labeller, e.g. maze3's route; -1 =
+  none), success (the environment's ``info["success"]`` at the end, where it reports one) and
+  its distance to the nearest held-out demonstration: the path distance
+  (:func:`learner.eval.scores.path_distance`) where the task sets a ``path_tolerance``, else the
+  MSE of normalized positions. Precision is the share within the tolerance (or below
+  ``eval_precision_mse``); the share per mode is over all samples (``none`` included).
+- S-MSE: for each held-out trajectory, the closest prior sample (time-aligned MSE of normalized
+  positions; a sample that ended early is padded with its last point).
+- R-MSE (models with an encoder): for each held-out trajectory, ``RECONSTRUCTIONS`` codes from
+  q(z | a random window of it), rolled out from the reset seed it was recorded with where known;
+  the closest counts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from common.gaussian import reparameterize
+from common.gym_env import GymVecEnv
+from learner.eval import scores
+
+RECONSTRUCTIONS = 4
+"""Reconstructions per held-out trajectory for R-MSE (each is a simulator rollout)."""
+MAX_BATCH = 256
+"""Environments stepped together."""
+
+
+@dataclass(frozen=True)
+class GymRollouts:
+    """K rollouts, NaN after each episode's end."""
+    observations: np.ndarray   # (K, T + 1, obs_dim)
+    actions: np.ndarray        # (K, T, act_dim), as the policy chose them (before clipping)
+    positions: np.ndarray      # (K, T + 1, dim)
+    lengths: np.ndarray        # (K,) steps of each episode
+    success: np.ndarray        # (K,) bool: the environment reported success at the end
+
+    def paths(self) -> list[np.ndarray]:
+        return [p[: n + 1] for p, n in zip(self.positions, self.lengths)]
+
+
+@torch.no_grad()
+def rollout_gym(nets, spec, z: np.ndarray, *, rng: np.random.Generator, deterministic: bool,
+                seeds: np.ndarray | None = None, max_steps: int | None = None) -> GymRollouts:
+    """Roll out one episode per code (row of ``z``) in ``spec``'s environment, from resets with
+    ``seeds`` (one per code) or seeds drawn from ``rng``."""
+    z = np.atleast_2d(np.asarray(z, dtype=np.float32))
+    parts = []
+    for c0 in range(0, len(z), MAX_BATCH):
+        sl = slice(c0, min(len(z), c0 + MAX_BATCH))
+        parts.append(_rollout_batch(nets, spec, z[sl], rng, deterministic,
+                                    None if seeds is None else np.asarray(seeds)[sl], max_steps or spec.max_steps))
+    T = max(p.actions.shape[1] for p in parts)
+
+    def padded(a: np.ndarray, length: int) -> np.ndarray:   # NaN rows after the batch's last step
+        return np.concatenate([a, np.full((len(a), length - a.shape[1]) + a.shape[2:], np.nan)], axis=1)
+    return GymRollouts(observations=np.concatenate([padded(p.observations, T + 1) for p in parts]),
+                       actions=np.concatenate([padded(p.actions, T) for p in parts]),
+                       positions=np.concatenate([padded(p.positions, T + 1) for p in parts]),
+                       lengths=np.concatenate([p.lengths for p in parts]),
+                       success=np.concatenate([p.success for p in parts]))
+
+
+def _rollout_batch(nets, spec, z, rng, deterministic, seeds, steps) -> GymRollouts:
+    K = len(z)
+    env = GymVecEnv(spec, K, rng)
+    try:
+        obs = env.reset(seeds=seeds) if seeds is not None else env.observation()
+        O = np.full((K, steps + 1, spec.obs_dim), np.nan)
+        A = np.full((K, steps, spec.act_dim), np.nan)
+        O[:, 0] = obs
+        alive = np.ones(K, dtype=bool)
+        lengths = np.full(K, steps, dtype=np.int64)
+        success = np.zeros(K, dtype=bool)
+        zt = torch.from_numpy(z)
+        for t in range(steps):
+            o = torch.from_numpy(obs)
+            if deterministic:
+                a = nets.policy.mean_action(o, zt)
+            else:
+                a = nets.policy.act_norm.inverse(nets.policy.distribution(o, zt).sample())
+            a = a.numpy().astype(np.float64)
+            obs, done = env.step(a)
+            A[alive, t] = a[alive]
+            O[alive, t + 1] = obs[alive]
+            ended = alive & done
+            lengths[ended] = t + 1
+            success[ended] = env.success[ended]
+            alive &= ~done
+            if not alive.any():
+                O, A = O[:, : t + 2], A[:, : t + 1]
+                break
+    finally:
+        env.close()
+    P = np.full(O.shape[:2] + (spec.dim,), np.nan)
+    ok = np.all(np.isfinite(O), axis=-1)
+    P[ok] = spec.positions(O[ok])
+    return GymRollouts(observations=O, actions=A, positions=P, lengths=lengths, success=success)
+
+
+def _aligned(path: np.ndarray, length: int) -> np.ndarray:
+    return scores.align(path[np.all(np.isfinite(path), axis=1)], length)
+
+
+def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = None, seed: int = 0,
+                 figures_dir: Path | None = None, log=print) -> dict:
+    """``mmgail eval`` of a run on a Gymnasium task (see the module docstring)."""
+    from common.expert_arrays import build_expert_arrays
+    from learner.eval.evaluate import _rel as rel
+    from learner.eval.evaluate import aggregate_posterior, model_size_mb, posterior_codes
+    cfg, task, nets, spec, info = run.cfg, run.task, run.nets, run.task.spec, run.task.gym
+    rng = np.random.default_rng([seed, 2026])
+    held = task.heldout
+    n_gt = min(trajectories or cfg.eval_trajectories, held.num_trajectories)
+    pick = _balanced(held.modes, n_gt)
+    held = held.subset(pick)
+    seeds = None if info.heldout_seeds is None else np.asarray(info.heldout_seeds)[pick]
+    K = samples or cfg.eval_samples
+    low, high = scores.position_bounds(list(task.train.positions))
+    gts = [scores.normalize(p, low, high) for p in held.positions]
+    arrays = build_expert_arrays(held, window=cfg.window, history=1)
+    det = cfg.eval_deterministic
+    name = run.checkpoint.name if run.checkpoint is not None else "current weights"
+    log(f"evaluating {name} (iteration {run.iteration}) in {spec.env_id}: {n_gt} held-out trajectories, "
+        f"{K} prior samples")
+
+    # prior samples ---------------------------------------------------------------------------
+    z = rng.standard_normal((K, cfg.latent_dim))
+    prior = rollout_gym(nets, spec, z, rng=rng, deterministic=det)
+    paths = prior.paths()
+    normed = [scores.normalize(p, low, high) for p in paths]
+    acc_s = scores.MinMseAccumulator(gts)
+    for i in range(n_gt):
+        acc_s.update(np.full(K, i), np.stack([_aligned(p, len(gts[i])) for p in normed]))
+    if info.path_tolerance is not None:
+        dist = np.array([min(scores.path_distance(p, g) for g in held.positions) for p in paths])
+        precise = dist <= info.path_tolerance
+    else:
+        _, dist = scores.nearest_reference([_aligned(p, len(p)) for p in normed], gts)
+        precise = dist < cfg.eval_precision_mse
+    result: dict = {
+        "checkpoint": rel(run.checkpoint, run.run_dir) if run.checkpoint is not None else None,
+        "iteration": run.iteration, "weights": run.weights, "env": cfg.env, "environment": spec.env_id,
+        "heldout_trajectories": n_gt, "samples": K, "deterministic_policy": det, "model": cfg.model,
+        "s_mse": acc_s.mean(), "s_mse_x1e3": acc_s.mean() * 1e3,
+        "precision": float(precise.mean()),
+        "precision_rule": (f"path distance <= {info.path_tolerance}" if info.path_tolerance is not None
+                           else f"MSE < {cfg.eval_precision_mse}"),
+        "success": float(prior.success.mean()), "episode_length": float(prior.lengths.mean()),
+        "model_size_mb": model_size_mb(nets),
+    }
+    names = info.mode_names or held.mode_names
+    labels = None
+    if info.label is not None:
+        labels = np.array([info.label(p) for p in paths], dtype=np.int64)
+    elif held.modes is not None:    # no labeller: the mode of the nearest held-out demonstration
+        near, _ = scores.nearest_reference([_aligned(p, len(p)) for p in normed], gts)
+        labels = held.modes[near].astype(np.int64)
+        names = names or tuple(str(m) for m in range(int(held.modes.max()) + 1))
+    if labels is not None:
+        share = {n: float(np.mean(labels == m)) for m, n in enumerate(names)}
+        share["none"] = float(np.mean(labels < 0))
+        result["mode_coverage"] = share
+        result["min_mode_share"] = min(share[n] for n in names)
+        result["precision_by_mode"] = {n: (float(precise[labels == m].mean()) if np.any(labels == m) else None)
+                                       for m, n in enumerate(names)}
+        result["success_by_mode"] = {n: (float(prior.success[labels == m].mean()) if np.any(labels == m) else None)
+                                     for m, n in enumerate(names)}
+        if info.label is not None and held.modes is not None:     # does the labeller agree with the recording?
+            held_labels = np.array([info.label(p) for p in held.positions])
+            result["heldout_label_agreement"] = float(np.mean(held_labels == held.modes))
+        result["mode_rule"] = "the task's labeller" if info.label is not None else "nearest held-out demonstration"
+    else:
+        result["mode_coverage"] = None
+
+    # R-MSE -----------------------------------------------------------------------------------
+    result["r_mse"] = result["r_mse_x1e3"] = None
+    codes = None
+    if nets.spec.has_encoder:
+        traj = np.repeat(np.arange(n_gt), RECONSTRUCTIONS)
+        mu, logvar = posterior_codes(nets, arrays, traj, rng)
+        zr = reparameterize(mu, logvar, rng.standard_normal(mu.shape))
+        rec = rollout_gym(nets, spec, zr, rng=rng, deterministic=det,
+                          seeds=None if seeds is None else seeds[traj])
+        acc_r = scores.MinMseAccumulator(gts)
+        rpaths = [scores.normalize(p, low, high) for p in rec.paths()]
+        for i in range(n_gt):
+            block = rpaths[i * RECONSTRUCTIONS:(i + 1) * RECONSTRUCTIONS]
+            acc_r.update(np.full(len(block), i), np.stack([_aligned(p, len(gts[i])) for p in block]))
+        result["r_mse"] = acc_r.mean()
+        result["r_mse_x1e3"] = acc_r.mean() * 1e3
+        result["reconstruction_success"] = float(rec.success.mean())
+        result["reconstructions_per_trajectory"] = RECONSTRUCTIONS
+        result["reconstruction_starts"] = "recorded reset seeds" if seeds is not None else "fresh resets"
+        wtraj = np.repeat(np.arange(n_gt), 8)
+        codes = posterior_codes(nets, arrays, wtraj, rng)
+        result["aggregate_posterior"] = aggregate_posterior(codes[0], codes[1], np.random.default_rng([seed, 2025]))
+        if held.modes is not None and len(np.unique(held.modes)) > 1:
+            result["silhouette"] = scores.silhouette(codes[0], held.modes[wtraj])
+    if figures_dir is not None:
+        result["figures"] = [rel(p, run.run_dir) for p in _figures(run, paths, labels, names, held, figures_dir, codes)]
+    return result
+
+
+def _balanced(modes: np.ndarray | None, n: int) -> np.ndarray:
+    """``n`` held-out indices, round robin over the modes where labelled."""
+    if modes is None:
+        return np.arange(n)
+    rank = np.empty(len(modes), dtype=np.int64)
+    for m in np.unique(modes):
+        where = np.flatnonzero(modes == m)
+        rank[where] = np.arange(len(where))
+    return np.sort(np.lexsort((modes, rank))[:n])
+
+
+def _figures(run, paths, labels, names, held, out: Path, codes) -> list[Path]:
+    from learner.eval import figures
+    out.mkdir(parents=True, exist_ok=True)
+    info, files = run.task.gym, []
+    p = out / "fig_prior_samples.png"
+    figures.plot_paths(p, paths, labels, names, info.draw_background,
+               f"{run.cfg.env}: prior samples (iteration {run.iteration})")
+    files.append(p)
+    p = out / "fig_heldout.png"
+    figures.plot_paths(p, list(held.positions), held.modes, names, info.draw_background,
+                       f"{run.cfg.env}: held-out demonstrations")
+    files.append(p)
+    if codes is not None:
+        p = out / "fig6_latent.png"
+        wmodes = None if held.modes is None else np.repeat(held.modes, 8)
+        figures.plot_latent(p, codes[0], wmodes, names, f"{run.cfg.env}: encoder means of held-out data")
+        files.append(p)
+    return files
+
+
+def generate_gym(run, z: np.ndarray, *, steps: int | None, out_npz: Path, out_png: Path, seed: int = 0) -> dict:
+    """Roll out each code from a fresh reset; write observations, actions, episode lengths and
+    positions (N, T, dim; NaN after an episode's end) with the codes (.npz), and a figure."""
+    info = run.task.gym
+    rng = np.random.default_rng(seed)
+    z = np.atleast_2d(np.asarray(z, dtype=np.float64))
+    r = rollout_gym(run.nets, run.task.spec, z, rng=rng, deterministic=run.cfg.eval_deterministic, max_steps=steps)
+    out_npz.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out_npz, observations=r.observations, actions=r.actions, lengths=r.lengths, positions=r.positions,
+             success=r.success, z=z)
+    paths = r.paths()
+    labels = None if info.label is None else np.array([info.label(p) for p in paths])
+    from learner.eval import figures
+    figures.plot_paths(out_png, paths, labels, info.mode_names, info.draw_background,
+                       f"{run.cfg.env}: generated trajectories")
+    out = {"npz": str(out_npz), "png": str(out_png), "steps": int(r.observations.shape[1] - 1),
+           "z": z.tolist(), "lengths": r.lengths.tolist(), "success": r.success.tolist()}
+    if labels is not None:
+        out["modes"] = [info.mode_names[m] if m >= 0 else "none" for m in labels]
+    return out

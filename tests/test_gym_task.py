@@ -1,0 +1,136 @@
+"""The Gymnasium path end to end on tiny budgets: tasks gym:ID and maze3, Minari and .npz
+demonstrations, time-limit ends bootstrapped, evaluation and generation in the simulator, and
+the bad inputs that must end with one line and exit 2 before anything is written."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import pendulum_demos
+from learner.tools.cli import main
+
+pytest.importorskip("gymnasium_robotics")
+pytest.importorskip("minari")
+
+TINY = ["--runtime", "inline", "--metrics-port", "-1", "--set", "horizon=16", "--set", "compile=off",
+        "--set", "actors=2", "--set", "minibatch=16", "--set", "disc_minibatch=16", "--set", "sia_pairs=4",
+        "--set", "vae_windows=4", "--set", "mmd_windows=8"]
+
+
+@pytest.fixture(autouse=True)
+def _datasets(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+
+
+def _pendulum_npz(path: Path, episodes: int = 6, steps: int = 20, seed: int = 0) -> Path:
+    return pendulum_demos(path, episodes=episodes, steps=steps, seed=seed)
+
+
+def _err(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_gym_env_from_an_npz_trains_evaluates_and_generates(tmp_path, capsys):
+    demos = _pendulum_npz(tmp_path / "pend.npz")
+    run = tmp_path / "run"
+    assert main(["train", "--env", "gym:Pendulum-v1", "--demos", str(demos), "--iterations", "2", "--out", str(run),
+                 "--set", "max_steps=12", "--set", "heldout_fraction=0.34", *TINY]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--samples", "4", "--no-figures"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["environment"] == "Pendulum-v1" and res["samples"] == 4
+    assert res["r_mse"] >= 0 and res["s_mse"] >= 0 and 0 <= res["precision"] <= 1
+    assert set(res["mode_coverage"]) == {"a", "b", "none"}      # labelled by the nearest held-out demo
+    assert res["mode_rule"] == "nearest held-out demonstration"
+    assert main(["generate", str(run), "--samples", "3"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    g = np.load(info["npz"])
+    assert g["observations"].shape[0] == 3 and g["observations"].shape[2] == 3 and g["actions"].shape[2] == 1
+    assert g["positions"].shape == g["observations"].shape      # no position defined: the whole observation
+    assert list(g["lengths"]) == [12, 12, 12]                   # Pendulum only ends by its time limit
+
+
+def test_maze3_trains_and_reports_routes_success_and_positions(tmp_path, capsys):
+    run = tmp_path / "maze"
+    assert main(["train", "--env", "maze3", "--iterations", "2", "--out", str(run), "--set", "demos_per_mode=2",
+                 "--set", "eval_trajectories=3", *TINY]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--samples", "5"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert set(res["mode_coverage"]) == {"top", "middle", "bottom", "none"}
+    assert sum(res["mode_coverage"].values()) == pytest.approx(1.0)
+    assert res["heldout_label_agreement"] == 1.0        # the route labeller agrees with the recorded routes
+    assert res["precision_rule"] == "path distance <= 0.25" and 0 <= res["success"] <= 1
+    assert res["reconstruction_starts"] == "recorded reset seeds"
+    assert {"fig_prior_samples.png", "fig_heldout.png"} <= {Path(f).name for f in res["figures"]}
+    assert main(["generate", str(run), "--samples", "4", "--length", "40"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    g = np.load(info["npz"])
+    assert g["positions"].shape[0] == 4 and g["positions"].shape[2] == 2 and g["observations"].shape[2] == 8
+    for p, n in zip(g["positions"], g["lengths"]):
+        assert np.all(np.isfinite(p[: n + 1])) and np.all(np.isnan(p[n + 1:]))
+    # positions are the point's x, y: columns 4, 5 of the flattened observation
+    np.testing.assert_array_equal(g["positions"][0, :5], g["observations"][0, :5, 4:6])
+
+
+def test_minari_dataset_alone_rebuilds_its_environment(tmp_path, capsys):
+    assert main(["demos", "--env", "maze3", "--per-mode", "2", "--out", "maze3-t-v0"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["episodes"] == 6
+    from learner.data.minari_io import read_minari
+    rec = read_minari("maze3-t-v0")
+    assert list(rec.modes) == [0, 0, 1, 1, 2, 2] and rec.mode_names == ("top", "middle", "bottom")
+    run = tmp_path / "fromdata"
+    assert main(["train", "--demos", "maze3-t-v0", "--iterations", "1", "--out", str(run), *TINY]) == 0
+    cfg = (run / "config.toml").read_text()
+    assert 'env = "gym"' in cfg and 'demos = "maze3-t-v0"' in cfg
+    # the same id again is refused before anything is recorded, and the dataset is untouched
+    before = sorted(p.stat().st_mtime_ns for p in (tmp_path / "datasets").rglob("*") if p.is_file())
+    assert main(["demos", "--env", "maze3", "--per-mode", "2", "--out", "maze3-t-v0"]) == 2
+    assert "already exists" in _err(capsys)
+    assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "datasets").rglob("*") if p.is_file()) == before
+
+
+def test_truncated_ends_carry_their_final_observation_and_are_bootstrapped(tmp_path):
+    from actors.worker import RolloutWorker
+    from common.config import TrainConfig
+    from common.expert_arrays import build_expert_arrays
+    from learner.algo.learner import Learner, RolloutBatch
+    from learner.data.task import load_task
+    demos = _pendulum_npz(tmp_path / "p.npz")
+    cfg = TrainConfig.load(None, ["env=gym:Pendulum-v1", f"demos={demos}", "max_steps=5", "actors=3", "horizon=12",
+                                  "minibatch=12", "disc_minibatch=12", "sia_pairs=4", "vae_windows=4",
+                                  "mmd_windows=8", "metrics_port=-1", "compile=off"])
+    task = load_task(cfg, log=lambda m: None)
+    expert = build_expert_arrays(task.train, window=cfg.window, history=1)
+    learner = Learner(cfg, task.spec, expert)
+    worker = RolloutWorker(spec=task.spec, expert=expert, num_envs=3, latent_dim=cfg.latent_dim, actor_index=0,
+                           seed=1)
+    worker.set_weights(learner.actor_weights(), 0)
+    parts = worker.rollout_split(12, 3)
+    for r in parts:            # every 5th step ends by the time limit: rows 4 and 9
+        assert r.truncated[:, 0].tolist() == [t in (4, 9) for t in range(12)]
+        assert r.final_obs.shape == (2, 3) and (r.dones == r.truncated).all()
+    # the final observation is the one the environment returned, not the next episode's first
+    assert not np.allclose(parts[0].final_obs[0], parts[0].obs[5, 0])
+    b = RolloutBatch.stack(parts[::-1], task.spec, expert)        # actor order restored, rows in (t, b) order
+    assert b.truncated is not None and int(b.truncated.sum()) == 6
+    want = np.concatenate([parts[a].final_obs[k:k + 1] for k in range(2) for a in range(3)])
+    np.testing.assert_array_equal(b.final_obs.numpy(), want)
+    # GAE sees V(final) at exactly those steps
+    seen = {}
+
+    def spy(module, inputs, output):
+        if len(inputs[0]) == 6:
+            seen["final"] = inputs[0].clone()
+    handle = learner.nets.value.register_forward_hook(spy)
+    learner.update(parts)
+    handle.remove()
+    torch.testing.assert_close(seen["final"], torch.from_numpy(want))
