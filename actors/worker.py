@@ -24,12 +24,16 @@ from common.expert_arrays import ExpertArrays
 
 class RolloutWorker:
     def __init__(self, *, spec: KinematicSpec, expert: ExpertArrays, num_envs: int, latent_dim: int,
-                 actor_index: int, seed: int, prior_episodes: float = 0.0) -> None:
+                 actor_index: int, seed: int, prior_episodes: float = 0.0,
+                 window_weighting: str = "windows") -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs} must be >= 1")
         if not 0.0 <= prior_episodes <= 1.0:
             raise ValueError(f"prior_episodes={prior_episodes} must lie in [0, 1]")
         self.prior_episodes = float(prior_episodes)
+        if window_weighting not in ("windows", "trajectories"):
+            raise ValueError(f"window_weighting={window_weighting!r}: expected 'windows' or 'trajectories'")
+        self.by_trajectory = window_weighting == "trajectories"
         self.spec, self.expert = spec, expert
         self.num_envs, self.latent_dim, self.actor_index = num_envs, latent_dim, actor_index
         self.seed = seed
@@ -57,7 +61,12 @@ class RolloutWorker:
         k = int(mask.sum())
         if k == 0:
             return
-        win = self.rng.integers(0, self.expert.num_windows, size=k)
+        if self.by_trajectory:      # a demonstration uniformly, then a window of it
+            x = self.expert
+            traj = self.rng.integers(0, x.num_trajectories, size=k)
+            win = x.window_offsets[traj] + (self.rng.random(k) * np.diff(x.window_offsets)[traj]).astype(np.int64)
+        else:
+            win = self.rng.integers(0, self.expert.num_windows, size=k)
         eps = self.rng.standard_normal((k, self.latent_dim)).astype(np.float32)
         if self.prior_episodes > 0:     # no draw otherwise: the paper's model keeps its random stream
             win = np.where(self.rng.random(k) < self.prior_episodes, PRIOR_WINDOW, win)

@@ -166,6 +166,11 @@ class TrainConfig:
                                "of the encoder of an expert window, so the policy also learns (judged by the "
                                "discriminator) where prior samples land; 0 = the paper's model.",
                                lo=0, hi=1, area="algorithm")
+    window_weighting: str = _f("windows", "How an expert window is drawn for the episodes' codes and the cVAE, MMD and "
+                               "corrective terms: 'windows' (every window alike, so a mode's share grows with the "
+                               "length of its demonstrations) or 'trajectories' (a demonstration uniformly, then a "
+                               "window in it: each demonstration counts once).", choices=("windows", "trajectories"),
+                               area="algorithm")
     mmd_coef: float = _f(10.0, "Weight of MMD^2 between the encoder means of expert windows (all together: the "
                          "aggregate posterior) and N(0, I), so that prior samples land where the policy learned "
                          "(0 = off, the paper's model; see the README's quality results).", lo=0, area="algorithm")

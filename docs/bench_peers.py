@@ -8,6 +8,8 @@ with the project on ``sys.path`` only for the environment and the experts:
     /tmp/peers/bin/pip install stable-baselines3==2.9.2 gymnasium tqdm rich tensorboard
     /tmp/peers/bin/pip install --no-deps imitation==1.0.1    # it pins an older SB3; 2.9.2 works here
     /tmp/peers/bin/python docs/bench_peers.py --seconds 40
+    /tmp/peers/bin/pip install gymnasium-robotics mujoco                  # for --env maze3
+    /tmp/peers/bin/python docs/bench_peers.py --env maze3 --seconds 40    # SB3 PPO on maze3
 
 Settings as ours: 8 environments in one DummyVecEnv, 1 torch thread, horizon 128 per env,
 4 epochs of minibatch 64, Adam 1e-4, gamma 0.99, GAE 0.95, clip 0.2, entropy 0.001, and
@@ -71,10 +73,28 @@ def steps_per_second(run_chunk, seconds: float, chunk: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def bench_sb3_ppo(seconds: float) -> float:
+def maze3_env(seed: int):
+    """One maze3 environment as mmgail steps it: PointMaze on the three-corridor map, 300-step
+    limit, the Dict observation flattened in key order (8 floats)."""
+    import gymnasium as gym
+    from gymnasium.wrappers import FlattenObservation
+
+    from common.gym_env import quiet_import
+    from learner.data.maze import ENV_ID, maze3_env_kwargs
+    gym.register_envs(quiet_import("gymnasium_robotics"))
+    env = FlattenObservation(gym.make(ENV_ID, max_episode_steps=300, **maze3_env_kwargs()))
+    env.reset(seed=seed)
+    return env
+
+
+def bench_sb3_ppo(seconds: float, env: str = "circle") -> float:
     from stable_baselines3.common.vec_env import DummyVecEnv
-    env_cls = make_env_class()
-    model = ppo(DummyVecEnv([lambda i=i: env_cls(i) for i in range(8)]))
+    if env == "maze3":
+        venv = DummyVecEnv([lambda i=i: maze3_env(i) for i in range(8)])
+    else:
+        env_cls = make_env_class()
+        venv = DummyVecEnv([lambda i=i: env_cls(i) for i in range(8)])
+    model = ppo(venv)
     return steps_per_second(lambda n: model.learn(n, reset_num_timesteps=False), seconds, 8 * 128 * 4)
 
 
@@ -113,8 +133,15 @@ def main() -> None:
     import torch
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--env", choices=("circle", "maze3"), default="circle",
+                    help="maze3: SB3 PPO only, on PointMaze with the three-corridor map (needs gymnasium-robotics)")
     args = ap.parse_args()
     torch.set_num_threads(1)
+    if args.env == "maze3":
+        import stable_baselines3
+        print(json.dumps({"env": "maze3", "sb3_version": stable_baselines3.__version__,
+                          "sb3_ppo_env_steps_per_s": bench_sb3_ppo(args.seconds, "maze3")}, indent=2))
+        return
     import imitation
     import stable_baselines3
     print(json.dumps({"sb3_version": stable_baselines3.__version__, "imitation_version": imitation.__version__,

@@ -134,3 +134,17 @@ def test_truncated_ends_carry_their_final_observation_and_are_bootstrapped(tmp_p
     learner.update(parts)
     handle.remove()
     torch.testing.assert_close(seen["final"], torch.from_numpy(want))
+
+
+def test_reproduce_runs_the_comparison_models_on_maze3(tmp_path):
+    from learner.tools import reproduce as rp
+    sets = list(TINY[5::2]) + [   # the --set values of TINY
+        "demos_per_mode=2", "eval_trajectories=3", "eval_samples=3", "iterations=1", "bc_iterations=3",
+        "cvae_bc_iterations=2", "cvae_bc_trajectories=2", "metrics_port=-1"]
+    res = rp.reproduce(env="maze3", seeds=1, out=tmp_path / "rep", sets=sets, runtime="inline", address=None,
+                       models=("bc", "cvae-bc", "gail", "infogail"), log=lambda m: None)
+    for model in ("bc", "cvae-bc", "gail", "infogail"):
+        s = res["summary"][model]
+        assert 0 <= s["precision"] <= 1 and 0 <= s["success"] <= 1 and s["s_mse_x1e3"] > 0, model
+    assert res["summary"]["bc"]["r_mse_x1e3"] is None and res["summary"]["cvae-bc"]["r_mse_x1e3"] > 0
+    assert "prior samples in the environment" in (tmp_path / "rep" / "tables.md").read_text()

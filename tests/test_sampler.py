@@ -108,3 +108,20 @@ def test_pairs_batch_rows_are_independent_pair_sets():
     b = ExpertSampler(arrays, np.random.default_rng(9)).pairs_batch(1, 10)
     for x, z in zip(a, b):
         np.testing.assert_array_equal(x, z[0])
+
+
+def test_trajectory_weighting_gives_each_demonstration_the_same_share():
+    """A long and a short demonstration: windows alike draw them ~ by length; 'trajectories' half
+    and half, and the window stays inside the chosen trajectory."""
+    from common.expert_arrays import build_expert_arrays
+    from learner.algo.sampler import ExpertSampler
+    long_, short = np.cumsum(np.ones((91, 2)), 0), np.cumsum(np.ones((11, 2)), 0)
+    es = ExpertSet(positions=(long_, short), actions=None, modes=None, mode_names=None, env="custom", source="t")
+    x = build_expert_arrays(es, window=4, history=2)         # 87 and 7 windows
+    by_win = ExpertSampler(x, np.random.default_rng(0)).windows(20000)
+    by_traj = ExpertSampler(x, np.random.default_rng(0), "trajectories").windows(20000)
+    share = lambda idx: float(np.mean(x.window_trajectory(idx) == 1))   # noqa: E731
+    assert abs(share(by_win) - 7 / 94) < 0.01 and abs(share(by_traj) - 0.5) < 0.02
+    assert by_traj.min() >= 0 and by_traj.max() < x.num_windows
+    with pytest.raises(ValueError):
+        ExpertSampler(x, np.random.default_rng(0), "episodes")

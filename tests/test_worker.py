@@ -115,3 +115,23 @@ def test_prior_episodes_code_a_share_of_episodes_from_the_prior():
     with pytest.raises(ValueError, match="prior_episodes"):
         RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=1, latent_dim=2, actor_index=0, seed=0,
                       prior_episodes=1.5)
+
+
+def test_trajectory_weighting_draws_each_demonstration_alike():
+    """Episode codes from window_weighting='trajectories': the trajectory of each episode's window
+    is uniform over demonstrations even when their lengths differ."""
+    from common.demos import ExpertSet
+    from common.expert_arrays import build_expert_arrays
+    from common.envs import custom_spec_from_demos
+    long_, short = np.cumsum(np.full((81, 2), 0.01), 0), np.cumsum(np.full((9, 2), 0.01), 0)
+    es = ExpertSet(positions=(long_, short), actions=None, modes=None, mode_names=None, env="custom", source="t")
+    x = build_expert_arrays(es, window=4, history=5)
+    spec = custom_spec_from_demos(es)
+    shares = {}
+    for weighting in ("windows", "trajectories"):
+        w = RolloutWorker(spec=spec, expert=x, num_envs=4000, latent_dim=2, actor_index=0, seed=3,
+                          window_weighting=weighting)
+        w.model = type("M", (), {"encode": staticmethod(lambda f: (np.zeros((len(f), 2)), np.zeros((len(f), 2))))})()
+        w._new_latents(np.ones(4000, dtype=bool))
+        shares[weighting] = float(np.mean(x.window_trajectory(w._win) == 1))
+    assert abs(shares["windows"] - 5 / 82) < 0.02 and abs(shares["trajectories"] - 0.5) < 0.03

@@ -209,7 +209,7 @@ class Learner:
         self.terms = make_terms(self.model.joint_terms, cfg, spec, expert)
         self._minibatch_loss, self._disc_loss = self.minibatch_loss, self.disc_loss
         self.rng = np.random.default_rng([cfg.seed, 7])
-        self.sampler = ExpertSampler(expert, self.rng)
+        self.sampler = ExpertSampler(expert, self.rng, cfg.window_weighting)
         self.gen = torch.Generator().manual_seed(cfg.seed + 11)
         self.version = 0            # policy version = number of updates applied
         self.skipped_steps = 0      # gradient steps refused for a non-finite loss or gradient

@@ -11,9 +11,12 @@ from common.expert_arrays import ExpertArrays
 class ExpertSampler:
     """Random draws from :class:`ExpertArrays` with a generator of its own."""
 
-    def __init__(self, arrays: ExpertArrays, rng: np.random.Generator) -> None:
+    def __init__(self, arrays: ExpertArrays, rng: np.random.Generator, weighting: str = "windows") -> None:
+        if weighting not in ("windows", "trajectories"):
+            raise ValueError(f"weighting={weighting!r}: expected 'windows' or 'trajectories'")
         self.x = arrays
         self.rng = rng
+        self.by_trajectory = weighting == "trajectories"
         self._lengths = np.diff(arrays.step_offsets)
         self._nwin = np.diff(arrays.window_offsets)
         self._joined: np.ndarray | None = None     # see window_features
@@ -34,7 +37,10 @@ class ExpertSampler:
         return self._joined[rows].reshape(len(idx), self.x.window_dim)
 
     def windows(self, n: int) -> np.ndarray:
-        """n window indices, uniform over all windows."""
+        """n window indices, uniform over all windows (weighting 'windows'), or a trajectory
+        uniformly and then a window in it (weighting 'trajectories')."""
+        if self.by_trajectory:
+            return self._window_in(self.rng.integers(0, self.x.num_trajectories, size=n))
         return self.rng.integers(0, self.x.num_windows, size=n)
 
     def _window_in(self, traj: np.ndarray) -> np.ndarray:

@@ -40,7 +40,8 @@ class Fleet:
         return self.cls.options(name=None).remote(
             actor_index=i, endpoint=self.endpoint,
             num_envs=self.cfg.envs_per_actor, latent_dim=self.cfg.latent_dim, seed=self.cfg.seed,
-            prior_episodes=self.cfg.prior_episodes, curve=self.curve(i) if self.curve else None, nice=self.cfg.actor_nice)
+            prior_episodes=self.cfg.prior_episodes, window_weighting=self.cfg.window_weighting,
+            curve=self.curve(i) if self.curve else None, nice=self.cfg.actor_nice)
 
     def submit(self, i: int, weights_ref, version: int, seed_words) -> None:
         ref = self.handles[i].rollout.remote(weights_ref, version, self.cfg.horizon, seed_words, [self.task_ref])

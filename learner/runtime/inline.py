@@ -29,7 +29,7 @@ class InlineRunner(RunnerHooks):
         self.checkpoint_every = cfg.checkpoint_every
         self.worker = RolloutWorker(spec=s.task.spec, expert=s.expert, num_envs=cfg.actors * cfg.envs_per_actor,
                                     latent_dim=cfg.latent_dim, actor_index=0, seed=cfg.seed,
-                                    prior_episodes=cfg.prior_episodes)
+                                    prior_episodes=cfg.prior_episodes, window_weighting=cfg.window_weighting)
 
     def step(self, it: int, stop) -> StepResult:
         t0 = time.perf_counter()
