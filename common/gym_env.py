@@ -93,12 +93,12 @@ def _gymnasium(env_id: str, extra: str):
 
 
 def quiet_import(name: str):
-    """``importlib.import_module(name)`` with whatever the import prints to stdout dropped:
-    gymnasium_robotics prints a note about its Adroit environments' versions on import, which
-    would otherwise land in front of the JSON that ``mmgail eval`` prints."""
+    """``importlib.import_module(name)`` with whatever the import prints dropped: gymnasium_robotics
+    prints a note about its Adroit environments' versions to stderr on import, which would
+    otherwise stand before every one-line error and progress line of a run that never uses them."""
     import contextlib
     import io
-    with contextlib.redirect_stdout(io.StringIO()):
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
         return importlib.import_module(name)
 
 

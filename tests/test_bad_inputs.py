@@ -218,3 +218,18 @@ def test_an_environment_that_returns_nan_stops_training_with_one_line(tmp_path, 
     line = _one_line(capsys)
     assert "non-finite observation" in line and NAN_ID in line
     assert not list(run.glob("checkpoints/*.pt"))
+
+
+def test_a_fresh_process_prints_one_line_for_a_missing_dataset(tmp_path):
+    """In a new process the simulator packages are imported for the first time (gymnasium_robotics
+    prints a note on import): the error is still the only line on stderr."""
+    import os
+    import subprocess
+    import sys
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "none")}
+    p = subprocess.run([sys.executable, "-m", "learner.tools.cli", "train", "--env", "maze3", "--demos", "nope-v0",
+                        "--out", str(tmp_path / "run"), "--metrics-port", "-1"],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 2
+    assert p.stderr.strip().splitlines() == [p.stderr.strip()] and "'nope-v0' not found" in p.stderr
+    assert not (tmp_path / "run").exists()

@@ -157,6 +157,7 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         "precision_rule": (f"path distance <= {info.path_tolerance}" if info.path_tolerance is not None
                            else f"MSE < {cfg.eval_precision_mse}"),
         "success": float(prior.success.mean()), "episode_length": float(prior.lengths.mean()),
+        "sample_distance": [round(float(v), 6) for v in dist],
         "model_size_mb": model_size_mb(nets),
     }
     names = info.mode_names or held.mode_names
@@ -170,6 +171,7 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
     if labels is not None:
         share = {n: float(np.mean(labels == m)) for m, n in enumerate(names)}
         share["none"] = float(np.mean(labels < 0))
+        result["sample_modes"] = [names[m] if m >= 0 else "none" for m in labels]
         result["mode_coverage"] = share
         result["min_mode_share"] = min(share[n] for n in names)
         result["precision_by_mode"] = {n: (float(precise[labels == m].mean()) if np.any(labels == m) else None)

@@ -32,8 +32,10 @@ class StreamError(RuntimeError):
 def expected_message_bytes(cfg: TrainConfig, spec) -> int:
     """Upper estimate of one rollout message of this config (arrays plus msgpack overhead)."""
     T, B = cfg.horizon, cfg.envs_per_actor
-    per_step = 4 * (spec.obs_dim + spec.act_dim + 1 + cfg.latent_dim) + 8 + 1 + 8
-    return T * B * per_step + 4 * B * spec.obs_dim + 4096
+    per_step = 4 * (spec.obs_dim + spec.act_dim + 1 + cfg.latent_dim) + 8 + 1 + 8 + 1   # ... dones, truncated
+    # final observations of time-limit ends: at most one per episode of the shortest possible length
+    finals = T * B // max(1, min(T, getattr(spec, "max_steps", T))) + B
+    return T * B * per_step + 4 * (B + finals) * spec.obs_dim + 4096
 
 
 def plausibility_bounds(cfg: TrainConfig, spec) -> dict[str, float]:
