@@ -7,8 +7,9 @@ epsilon ~ N(0, I), and sets z = mu(window) + sigma(window) * epsilon with its co
 Episodes continue across calls to :meth:`RolloutWorker.rollout`, as in standard PPO.
 
 The environment comes from the task's spec (``spec.make_vec_env``): the kinematic point world or
-a batch of Gymnasium environments. An episode that a time limit ends (``env.truncated``) is
-reported with its final observation, so that the learner can bootstrap through the cut.
+a batch of Gymnasium environments. An episode that a time limit ends (``env.truncated``; with
+``bootstrap_terminations`` every end) is reported with its final observation, so that the
+learner can bootstrap through the cut.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from common.expert_arrays import ExpertArrays
 class RolloutWorker:
     def __init__(self, *, spec: KinematicSpec, expert: ExpertArrays, num_envs: int, latent_dim: int,
                  actor_index: int, seed: int, prior_episodes: float = 0.0,
-                 window_weighting: str = "windows") -> None:
+                 window_weighting: str = "windows", bootstrap_terminations: bool = False) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs} must be >= 1")
         if not 0.0 <= prior_episodes <= 1.0:
@@ -34,6 +35,7 @@ class RolloutWorker:
         if window_weighting not in ("windows", "trajectories"):
             raise ValueError(f"window_weighting={window_weighting!r}: expected 'windows' or 'trajectories'")
         self.by_trajectory = window_weighting == "trajectories"
+        self.bootstrap_all = bool(bootstrap_terminations)
         self.spec, self.expert = spec, expert
         self.num_envs, self.latent_dim, self.actor_index = num_envs, latent_dim, actor_index
         self.seed = seed
@@ -108,7 +110,7 @@ class RolloutWorker:
             dones[t] = done
             self._ep_len += 1
             if done.any():
-                cut = self.env.truncated & done
+                cut = done if self.bootstrap_all else self.env.truncated & done
                 if cut.any():
                     truncs[t] = cut
                     finals.append(np.array(nxt[cut], dtype=np.float32))

@@ -166,6 +166,12 @@ class TrainConfig:
                                "of the encoder of an expert window, so the policy also learns (judged by the "
                                "discriminator) where prior samples land; 0 = the paper's model.",
                                lo=0, hi=1, area="algorithm")
+    bootstrap_terminations: bool = _f(False, "Bootstrap through an environment's terminations as through its time "
+                                      "limits: the learner adds gamma * V(final observation) instead of ending the "
+                                      "return. The GAIL reward is positive at every step, so an ending costs the rest "
+                                      "of it, and a policy learns to stay out of a goal whose reaching ends the "
+                                      "episode (PointMaze); bootstrapping takes that cost away (an approximation of "
+                                      "absorbing states).", area="algorithm")
     window_weighting: str = _f("windows", "How an expert window is drawn for the episodes' codes and the cVAE, MMD and "
                                "corrective terms: 'windows' (every window alike, so a mode's share grows with the "
                                "length of its demonstrations) or 'trajectories' (a demonstration uniformly, then a "

@@ -66,12 +66,16 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
     TaskEntry(name="maze3", module="maze3",
               summary="PointMaze (MuJoCo) with three corridors from start to goal; a waypoint expert per corridor",
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 60),
-                        ("eval_samples", 120), ("window_weighting", "trajectories"), ("prior_episodes", 0.25)),
+                        ("eval_samples", 120), ("window_weighting", "trajectories"), ("prior_episodes", 0.25),
+                        ("bootstrap_terminations", True)),
               why="The corrective term moves position histories; a Gymnasium observation is not one. The "
                   "middle route's demonstrations are half as long as the others, so with windows drawn alike "
                   "it had ~20 % of the windows and 19-23 % of the prior samples (seed 0; 31 % with "
                   "window_weighting = trajectories). Imprecise prior samples sat in the prior's tails "
                   "(|z| > 1.5: precision 0.54-0.59 against 0.77 below 1.5), which prior-coded episodes train. "
+                  "Reaching the goal ends a PointMaze episode and GAIL's reward is positive at every step, so "
+                  "failing samples came within 0.45-0.56 of the goal, stayed near it for 30-80 steps and left "
+                  "(seed 1); bootstrapping terminations takes that cost of ending away. "
                   "100 episodes a route record in ~10 s; 60 held-out episodes and 120 prior samples evaluate "
                   "in under a minute."),
     TaskEntry(name="gym", module="gym", match="prefix",

@@ -20,8 +20,9 @@ class Rollout:
     z = mu(window) + sigma(window) * epsilon, so the learner can recompute z with gradients; an
     episode with window ``PRIOR_WINDOW`` had z = epsilon ~ N(0, I).
 
-    ``truncated[t, b]`` marks an episode end by a time limit (a Gymnasium ``truncated``; never on
-    the kinematic tasks, whose ends are all terminal): the learner bootstraps through it with the
+    ``truncated[t, b]`` marks an episode end to bootstrap through: a time limit (a Gymnasium
+    ``truncated``), or any end with ``bootstrap_terminations``; by default never on the kinematic
+    tasks, whose ends are all terminal. The learner bootstraps through it with the
     value of the episode's final observation, the matching row of ``final_obs`` (rows in (t, b)
     order of the true ``truncated`` entries). Left out, none is truncated.
     """

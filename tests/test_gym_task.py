@@ -148,3 +148,47 @@ def test_reproduce_runs_the_comparison_models_on_maze3(tmp_path):
         assert 0 <= s["precision"] <= 1 and 0 <= s["success"] <= 1 and s["s_mse_x1e3"] > 0, model
     assert res["summary"]["bc"]["r_mse_x1e3"] is None and res["summary"]["cvae-bc"]["r_mse_x1e3"] > 0
     assert "prior samples in the environment" in (tmp_path / "rep" / "tables.md").read_text()
+
+
+def test_bootstrap_terminations_reports_every_end_for_bootstrapping():
+    """An environment that terminates every 3 steps: by default its ends are terminal (no final
+    observations sent); with bootstrap_terminations every end carries its final observation."""
+    import gymnasium as gym
+
+    from actors.worker import RolloutWorker
+    from common.expert_arrays import build_expert_arrays
+    from common.gym_env import probe_gym_spec
+    from common.demos import ExpertSet
+
+    class EndsEveryThree(gym.Env):
+        observation_space = gym.spaces.Box(-10.0, 10.0, (2,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.t = 0
+            return np.zeros(2, np.float32), {}
+
+        def step(self, action):
+            self.t += 1
+            return np.full(2, self.t, np.float32), 0.0, self.t == 3, False, {}
+    env_id = "MmgailEndsEveryThree-v0"
+    if env_id not in gym.registry:
+        gym.register(env_id, entry_point=EndsEveryThree, max_episode_steps=50)
+    spec = probe_gym_spec(name=f"gym:{env_id}", env_id=env_id)
+    obs = tuple(np.arange(8, dtype=float)[:, None].repeat(2, 1) for _ in range(3))
+    es = ExpertSet(positions=obs, actions=tuple(np.zeros((7, 1)) for _ in range(3)), modes=None, mode_names=None,
+                   env=spec.name, source="t", observations=obs)
+    x = build_expert_arrays(es, window=2, history=1)
+    from common.config import TrainConfig
+    from learner.algo.learner import build_nets
+    nets = build_nets(TrainConfig(window=2, metrics_port=-1), spec, x)
+    weights = {k: v.detach().numpy() for k, v in nets.state_dict().items()}
+    for boot, want in ((False, 0), (True, 3)):
+        w = RolloutWorker(spec=spec, expert=x, num_envs=1, latent_dim=2, actor_index=0, seed=0,
+                          bootstrap_terminations=boot)
+        w.set_weights(weights, 0)
+        r = w.rollout(9)
+        assert int(r.dones.sum()) == 3 and int(r.truncated.sum()) == want
+        if boot:
+            np.testing.assert_array_equal(r.final_obs, np.full((3, 2), 3.0))   # the last observation, not a reset

@@ -29,7 +29,8 @@ class InlineRunner(RunnerHooks):
         self.checkpoint_every = cfg.checkpoint_every
         self.worker = RolloutWorker(spec=s.task.spec, expert=s.expert, num_envs=cfg.actors * cfg.envs_per_actor,
                                     latent_dim=cfg.latent_dim, actor_index=0, seed=cfg.seed,
-                                    prior_episodes=cfg.prior_episodes, window_weighting=cfg.window_weighting)
+                                    prior_episodes=cfg.prior_episodes, window_weighting=cfg.window_weighting,
+                                    bootstrap_terminations=cfg.bootstrap_terminations)
 
     def step(self, it: int, stop) -> StepResult:
         t0 = time.perf_counter()
