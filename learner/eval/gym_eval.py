@@ -146,7 +146,7 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         dist = np.array([min(scores.path_distance(p, g) for g in held.positions) for p in paths])
         precise = dist <= info.path_tolerance
     else:
-        _, dist = scores.nearest_reference([_aligned(p, len(p)) for p in normed], gts)
+        _, dist = scores.nearest_reference(normed, gts)
         precise = dist < cfg.eval_precision_mse
     result: dict = {
         "checkpoint": rel(run.checkpoint, run.run_dir) if run.checkpoint is not None else None,
@@ -165,7 +165,7 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
     if info.label is not None:
         labels = np.array([info.label(p) for p in paths], dtype=np.int64)
     elif held.modes is not None:    # no labeller: the mode of the nearest held-out demonstration
-        near, _ = scores.nearest_reference([_aligned(p, len(p)) for p in normed], gts)
+        near, _ = scores.nearest_reference(normed, gts)
         labels = held.modes[near].astype(np.int64)
         names = names or tuple(str(m) for m in range(int(held.modes.max()) + 1))
     if labels is not None:
