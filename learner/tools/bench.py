@@ -253,12 +253,10 @@ def _env_alone_worker(spec, num_envs: int, seconds: float, seed: int, out) -> No
     out.put(steps / (time.perf_counter() - t0))
 
 
-def bench_env_alone(cfg: TrainConfig, seconds: float, processes: int) -> dict:
-    """Steps/s of the environment alone (uniform random actions, ``envs_per_actor`` envs a process)
-    in ``processes`` processes at once: what the cores can step with no policy and no learner."""
+def bench_env_alone(cfg: TrainConfig, spec, seconds: float, processes: int) -> dict:
+    """Steps/s of ``spec``'s environment alone (uniform random actions, ``envs_per_actor`` envs a
+    process) in ``processes`` processes at once: what the cores can step with no policy and no learner."""
     import multiprocessing as mp
-    from learner.data.task import load_task
-    spec = load_task(cfg, log=lambda m: None).spec
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     procs = [ctx.Process(target=_env_alone_worker, args=(spec, cfg.envs_per_actor, seconds, i, q))
@@ -347,17 +345,14 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
         result["ppo"] = bench_ppo(cfg, seconds)
     if "e2e" in what:
         result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root, modes=modes, envs=envs)
-        if _steps_a_simulator(cfg):
-            alone = {n: bench_env_alone(cfg, seconds, n) for n in sorted({1, cfg.ray_num_cpus})}
+        from learner.data.task import load_task
+        spec = load_task(cfg, log=lambda m: None).spec
+        if getattr(spec, "kind", "") == "gymnasium":     # a simulator: beside it alone on the same cores
+            alone = {n: bench_env_alone(cfg, spec, seconds, n) for n in sorted({1, cfg.ray_num_cpus})}
             result["env_alone"] = alone
             cores = alone[cfg.ray_num_cpus]["steps_per_s"]
             result["e2e"]["share_of_env_alone"] = {k: r["env_steps_per_s"] / cores for k, r in result["e2e"]["runs"].items()}
     return result
-
-
-def _steps_a_simulator(cfg: TrainConfig) -> bool:
-    from learner.data.task import load_task
-    return getattr(load_task(cfg, log=lambda m: None).spec, "kind", "") == "gymnasium"
 
 
 def main_bench(args) -> int:
