@@ -3,6 +3,8 @@
 global:
   scrape_interval: 5s
   evaluation_interval: 15s
+rule_files:
+  - alerts.yml
 scrape_configs:
   - job_name: mmgail-learner
     metrics_path: /metrics

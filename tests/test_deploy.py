@@ -1,5 +1,7 @@
 """deploy/ files parse, and the names they reference exist in the code."""
 import json
+import shutil
+import subprocess
 import re
 from pathlib import Path
 
@@ -97,14 +99,47 @@ def test_gauges_without_a_measurement_have_no_sample():
     assert not any(line.startswith("mmgail_eval_r_mse ") for line in text.splitlines())
 
 
+def test_alert_rules_load_and_name_real_metrics():
+    assert "alerts.yml" in _load("prometheus.yml")["rule_files"]
+    rules = [r for g in _load("alerts.yml")["groups"] for r in g["rules"]]
+    used = {m for r in rules for m in re.findall(r"mmgail_[a-z0-9_]+", r["expr"])}
+    assert len(rules) >= 5 and used and used <= set(METRIC_NAMES), used - set(METRIC_NAMES)
+    assert all(r["alert"].startswith("Mmgail") and r["annotations"]["summary"] for r in rules)
+    promtool = shutil.which("promtool")
+    if promtool:
+        out = subprocess.run([promtool, "check", "rules", str(DEPLOY / "alerts.yml")], capture_output=True, text=True)
+        assert out.returncode == 0, out.stdout + out.stderr
+
+
 def test_committed_results_carry_no_machine_paths():
-    import re
-    import subprocess
     files = subprocess.run(["git", "ls-files", "docs", "README.md"], cwd=DEPLOY.parent, capture_output=True,
                            text=True).stdout.split()
+    assert "README.md" in files and any(f.endswith(".json") for f in files), "not a git checkout with docs"
     bad = []
     for f in files:
         if f.endswith((".json", ".md")):
             text = (DEPLOY.parent / f).read_text()
             bad += [f"{f}: {m}" for m in re.findall(r'"(/(?:work|root|home|tmp)/[^"]*)"', text)]
     assert bad == []
+
+
+def test_install_takes_torch_from_the_index_it_is_given(tmp_path):
+    """deploy/install.sh with MMGAIL_TORCH_INDEX hands that index to pip for torch, and only for torch."""
+    venv = tmp_path / "venv"
+    (venv / "bin").mkdir(parents=True)
+    log = tmp_path / "calls"
+    fake = venv / "bin" / "python"      # records every call; "import torch" fails, so torch gets installed
+    fake.write_text(f'#!/bin/sh\necho "$@" >> {log}\ncase "$*" in *"import torch"*) exit 1;; esac\nexit 0\n')
+    fake.chmod(0o755)
+    env = {"PATH": "/usr/bin:/bin", "MMGAIL_VENV": str(venv), "MMGAIL_EXTRAS": ""}
+    for index, expect in (("https://example.invalid/cpu", "--index-url https://example.invalid/cpu"), ("", None)):
+        log.write_text("")
+        run = subprocess.run(["bash", str(DEPLOY / "install.sh")], env={**env, "MMGAIL_TORCH_INDEX": index},
+                             capture_output=True, text=True)
+        assert run.returncode == 0, run.stderr
+        calls = log.read_text().splitlines()
+        torch_call = [c for c in calls if "install torch==2.13.0" in c]
+        project_call = [c for c in calls if "install -e" in c]
+        assert len(torch_call) == 1 and len(project_call) == 1, calls
+        assert ("--index-url" in torch_call[0]) == (expect is not None) and (expect or "") in torch_call[0]
+        assert "--index-url" not in project_call[0]

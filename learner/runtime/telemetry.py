@@ -1,7 +1,7 @@
 """Prometheus metrics of the learner (prefix ``mmgail_``, base units, ``_total`` on counters).
 
-The names here are a public contract: the Grafana dashboard and alert rules in ``deploy/``
-refer to them, and a test checks that every name they use is defined in :data:`METRIC_NAMES`.
+The names here are a public contract: the Grafana dashboard and the alert rules in ``deploy/``
+(``deploy/alerts.yml``) refer to them, and tests check that every name they use is in :data:`METRIC_NAMES`.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@
   worker, networks and PPO hyperparameters (actors x envs_per_actor envs, horizon, epochs,
   minibatch), policy and value only - no discriminator, no encoder, z from the prior, reward 0
   (it measures speed, not learning). Env steps/s end to end (rollout + update).
-- ``e2e``: end-to-end env steps/s of the Ray runtime in local mode, sync and async, for each actor
+- ``e2e``: end-to-end env steps/s of the Ray runtime in local mode, sync, pipelined and async, for each actor
   count, plus the peak RSS of the whole process tree (learner, raylet, GCS, actors), and per run
   whether the learner or the environment was the bottleneck. On a Gymnasium task also
   ``env_alone``: the environment alone, random actions, in 1 process and in ``ray_num_cpus``
