@@ -160,8 +160,12 @@ def test_every_registry_entry_builds_trains_one_step_and_checkpoints(model, tmp_
     for name in spec.extra_nets:
         assert any(k.startswith(f"{name}.") for k in run.nets.state_dict())
     assert set(run.nets.used_modules()) == set(spec.trained)
-    for term in spec.joint_terms:
-        assert any(k.startswith("loss/") for k in metrics), term
+    term_keys = {"cvae": "loss/cvae_nll", "contrastive": "loss/contrastive", "posterior": "loss/posterior_nll",
+                 "mmd": "loss/mmd", "corrective": "loss/corrective_nll"}
+    for term in spec.joint_terms:       # every joint term of the model ran and reported its loss
+        assert np.isfinite(metrics[term_keys[term]]), term
+    for term in set(term_keys) - set(spec.joint_terms):
+        assert term_keys[term] not in metrics, term
 
 
 def test_registry_entries_are_consistent():

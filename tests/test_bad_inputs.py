@@ -107,6 +107,49 @@ def _cases(r):
 
 
 CASE_NAMES = list(_cases(__import__("pathlib").Path("/x")))
+ABOUT = {  # a word of each case's message, so that the one line is about the case
+    'seed 1e20': 'seed=',
+    'seed 2**40': 'seed=',
+    'window 1000': 'window=1000',
+    'window longer than the demos': 'window=600',
+    'horizon 1e8': 'horizon=',
+    'batch beyond memory': 'steps per iteration',
+    'TOML nested 3000 deep': 'nested',
+    'positions +-1e308': "'positions'",
+    'non-zip .npz': 'not an .npz',
+    'decompression bomb': 'inflate',
+    'broken BVH': 'broken.bvh',
+    'broken AMASS': "'poses'",
+    '--out is a file': 'is a file',
+    '--out under a file': 'cannot be made',
+    '--out holds a run': 'already holds a run',
+    '--resume with --env': '--env',
+    '--z nan': "--z 'nan",
+    '--z inf': "--z 'inf",
+    '--z 1e999': "--z '1e999",
+    '--z 1,,2': 'empty value',
+    '--z wrong size': 'latent dimension',
+    '--length 1e11': '--length',
+    '--steps 1': '--steps 1',
+    'generate over a demo file': '--force',
+    'generate --samples 0': '--samples 0',
+    'generate --z with --from-demos': '--from-demos',
+    'generate --start outside the region': 'valid region',
+    'generate --start wrong size': '--start has 3',
+    'generate --start nan': "--start 'nan",
+    'generate --start-demo out of range': '--start-demo 100000',
+    'generate --start and --start-demo': 'not both',
+    'eval --trajectories -3': '--trajectories -3',
+    'eval --samples 0': '--samples 0',
+    'eval: checkpoint missing fields': 'malformed field',
+    'eval: newest checkpoint from another task': 'does not belong',
+    'eval: demo file changed': 'training demonstrations',
+    'eval: not a run': 'no such run',
+}
+
+
+def test_every_case_says_what_its_message_is_about():
+    assert set(ABOUT) == set(CASE_NAMES)
 
 
 def _snapshot(root):
@@ -130,6 +173,7 @@ def test_bad_input_is_one_line_exit_2_and_changes_nothing(world, case, capsys):
         lines = [line for line in err.splitlines() if line.strip() and not line.startswith(("evaluating ", "warning"))]
         assert rc == 2, (case, err[-2000:])
         assert len(lines) == 1 and lines[0].startswith(f"mmgail {argv[0]}: error: "), (case, err[-2000:])
+        assert ABOUT[case] in lines[0], (case, lines[0])
         assert "Traceback" not in err
         assert _snapshot(world) == before, case
     finally:

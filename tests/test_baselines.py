@@ -168,6 +168,19 @@ def test_summarize_mean_and_sample_sd():
     assert s["paper_s_mse_x1e3"] == 0.076
 
 
+def test_a_diverged_seed_counts_in_the_tables():
+    from learner.tools.reproduce import markdown_tables, summarize
+    runs = {"ours": [{"r_mse_x1e3": 1.0, "s_mse_x1e3": 2.0, "min_mode_share": 0.1, "model_size_mb": 0.3},
+                     {"r_mse_x1e3": float("nan"), "s_mse_x1e3": float("inf"), "min_mode_share": 0.3,
+                      "model_size_mb": 0.3},
+                     {"r_mse_x1e3": 3.0, "s_mse_x1e3": 4.0, "min_mode_share": 0.2, "model_size_mb": 0.3}]}
+    s = summarize("circle", runs)["ours"]
+    assert s["seeds"] == 3 and s["r_mse_x1e3_diverged"] == 1 and s["s_mse_x1e3_diverged"] == 1
+    assert s["r_mse_x1e3"] == 2.0 and "min_mode_share_diverged" not in s and s["min_mode_share"] == pytest.approx(0.2)
+    md = markdown_tables({"env": "circle", "seeds": 3, "summary": {"ours": s}}).splitlines()
+    assert "| Ours | diverged on 1 of 3 seed(s); the rest 2.000 ± 1.414 | 0.156 |" in md
+
+
 def test_reproduce_resumes_after_interruption(tmp_path, monkeypatch):
     from learner.tools import reproduce as rp
     from learner.algo.learner import Learner as L

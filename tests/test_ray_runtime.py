@@ -261,21 +261,35 @@ def test_real_prometheus_scrapes_growing_env_steps(ray_cluster, tmp_path):
 def test_curve_stream_accepts_actors_and_shuts_out_plain_senders(ray_cluster, tmp_path):
     import zmq
     from learner.runtime.ray_service import train_ray
+    from zmq.utils.monitor import recv_monitor_message
     ctx = zmq.Context()
     push = ctx.socket(zmq.PUSH)
     push.setsockopt(zmq.LINGER, 0)
+    monitor = push.get_monitor_socket()
+    events = []
 
     def ready(info):
         push.connect(info["endpoint"])          # no CURVE keys: the handshake fails
-        push.send(b"garbage from outside", zmq.NOBLOCK) if push.poll(0, zmq.POLLOUT) else None
+        deadline = time.time() + 5
+        while time.time() < deadline and zmq.EVENT_CONNECTED not in events:
+            if monitor.poll(100):
+                events.append(recv_monitor_message(monitor)["event"])
+        if push.poll(0, zmq.POLLOUT):
+            push.send(b"garbage from outside", zmq.NOBLOCK)
 
     try:
         m = train_ray(tiny(iterations=2, curve=True), tmp_path / "r", log=lambda s: None, on_ready=ready)
+        while monitor.poll(200):
+            events.append(recv_monitor_message(monitor)["event"])
     finally:
+        push.disable_monitor()
+        monitor.close(0)
         push.close(0)
         ctx.term()
     assert m["iteration"] == 2
-    assert m["stream/rejected"] == 0.0
+    assert zmq.EVENT_CONNECTED in events, events                   # the plain sender reached the socket ...
+    assert zmq.EVENT_HANDSHAKE_SUCCEEDED not in events, events     # ... and was never let in
+    assert m["stream/rejected"] == 0.0                             # nothing of it reached the stream
 
 
 def test_busy_metrics_port_is_a_clear_error_before_ray_starts(tmp_path, capsys):

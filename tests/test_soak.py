@@ -145,7 +145,8 @@ def test_soak(tmp_path):
     fuzzer = threading.Thread(target=fuzz, daemon=True)
     fuzzer.start()
     t_end = time.monotonic() + 60 * minutes
-    kills, rss, next_kill = 0, [], time.monotonic() + 120
+    first_kill_s, kill_every_s = min(120.0, 20.0 * minutes), min(180.0, 30.0 * minutes)   # a short run kills too
+    kills, rss, next_kill = 0, [], time.monotonic() + first_kill_s
     rng = random.Random(3)
     try:
         while time.monotonic() < t_end:
@@ -155,7 +156,7 @@ def test_soak(tmp_path):
                 if pids:
                     os.kill(rng.choice(pids), signal.SIGKILL)
                     kills += 1
-                next_kill = time.monotonic() + 180
+                next_kill = time.monotonic() + kill_every_s
             rss.append((time.monotonic(), _tree_rss(proc.pid), _tree_pss(proc.pid)))
             time.sleep(10)
     finally:
@@ -187,6 +188,7 @@ def test_soak(tmp_path):
     assert summary["max_gap_s"] <= 10.0
     assert summary["rss_growth"] < 0.05
     assert summary["pss_growth"] < 0.05
+    assert kills >= 1 and sent[0] >= 100, (kills, sent[0])     # the checks below are about something
     assert summary["actor_restarts_counted"] >= kills
     # every fuzz message is rejected and counted (none is valid); a few may still be in flight
     assert summary["messages_rejected"] >= 0.95 * sent[0]

@@ -129,7 +129,11 @@ def test_collect_async_returns_none_when_stopped_and_keeps_pending():
         pending: deque = deque()
         batch = collect_async(fleet, st, pending, None, 6, cfg, SimpleNamespace(set=False))
         assert len(batch) == 2 and {r.version for r in batch} == {6}
+        pending.append(batch[1])            # a rollout left over from an earlier round
         assert collect_async(fleet, st, pending, None, 6, cfg, SimpleNamespace(set=True)) is None
+        assert list(pending) == [batch[1]]  # a stop keeps it for the next call
+        again = collect_async(fleet, st, pending, None, 6, cfg, SimpleNamespace(set=False))
+        assert again[0] is batch[1] and len(again) == 2   # the oldest first
 
 
 @pytest.mark.parametrize("env", ["circle", "traffic"])

@@ -62,26 +62,27 @@ def run_one(cfg: TrainConfig, run_dir: Path, *, address: str | None, eval_sample
     return res
 
 
-def _mean_sd(values: list) -> tuple[float | None, float | None]:
-    v = [x for x in values if x is not None and math.isfinite(x)]
+def _mean_sd(values: list) -> tuple[float | None, float | None, int]:
+    """Mean and sample sd over the finite values, and how many seeds diverged (a non-finite
+    value). None (a metric the model does not have) is left out; a diverged seed is counted."""
+    given = [x for x in values if x is not None]
+    v = [x for x in given if math.isfinite(x)]
+    diverged = len(given) - len(v)
     if not v:
-        return None, None
-    return float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0
+        return None, None, diverged
+    return float(np.mean(v)), (float(np.std(v, ddof=1)) if len(v) > 1 else 0.0), diverged
 
 
 def summarize(env: str, runs: dict[str, list[dict]]) -> dict:
     summary = {}
     for model, rs in runs.items():
-        r, rsd = _mean_sd([x.get("r_mse_x1e3") for x in rs])
-        s, ssd = _mean_sd([x.get("s_mse_x1e3") for x in rs])
-        cov, covsd = _mean_sd([x.get("min_mode_share") for x in rs])
-        sil, silsd = _mean_sd([x.get("silhouette") for x in rs])
-        prec, precsd = _mean_sd([x.get("precision") for x in rs])
-        succ, succsd = _mean_sd([x.get("success") for x in rs])
-        summary[model] = {"precision": prec, "precision_sd": precsd, "success": succ, "success_sd": succsd,
-                          "seeds": len(rs), "r_mse_x1e3": r, "r_mse_x1e3_sd": rsd, "s_mse_x1e3": s,
-                          "s_mse_x1e3_sd": ssd, "min_mode_share": cov, "min_mode_share_sd": covsd,
-                          "silhouette": sil, "silhouette_sd": silsd,
+        row = {"seeds": len(rs)}
+        for key in ("precision", "success", "r_mse_x1e3", "s_mse_x1e3", "min_mode_share", "silhouette"):
+            mean, sd, diverged = _mean_sd([x.get(key) for x in rs])
+            row[key], row[f"{key}_sd"] = mean, sd
+            if diverged:
+                row[f"{key}_diverged"] = diverged
+        summary[model] = {**row,
                           "model_size_mb": rs[0].get("model_size_mb") if rs else None,
                           "paper_r_mse_x1e3": model_spec(model).paper("r_mse", env),
                           "paper_s_mse_x1e3": model_spec(model).paper("s_mse", env),
@@ -89,10 +90,18 @@ def summarize(env: str, runs: dict[str, list[dict]]) -> dict:
     return summary
 
 
-def _fmt(m: float | None, sd: float | None, digits: int = 3) -> str:
-    if m is None:
+def _fmt(m: float | None, sd: float | None, digits: int = 3, diverged: int = 0, seeds: int | None = None) -> str:
+    """mean ± sd; a metric with diverged seeds says how many, then the others' mean ± sd."""
+    if m is None and not diverged:
         return "-"
-    return f"{m:.{digits}f} ± {sd:.{digits}f}" if sd is not None else f"{m:.{digits}f}"
+    text = "-" if m is None else (f"{m:.{digits}f} ± {sd:.{digits}f}" if sd is not None else f"{m:.{digits}f}")
+    if diverged:
+        return f"diverged on {diverged} of {seeds} seed(s); the rest {text}"
+    return text
+
+
+def _cell(s: dict, key: str, digits: int = 3) -> str:
+    return _fmt(s[key], s[f"{key}_sd"], digits, s.get(f"{key}_diverged", 0), s.get("seeds"))
 
 
 def _paper(v: float | None) -> str:
@@ -108,7 +117,7 @@ def markdown_tables(results: dict) -> str:
              "| Model | measured | paper |", "|---|---|---|"]
     for m in ENCODER_MODELS:
         if m in summ:
-            lines.append(f"| {LABELS[m]} | {_fmt(summ[m]['r_mse_x1e3'], summ[m]['r_mse_x1e3_sd'])} | "
+            lines.append(f"| {LABELS[m]} | {_cell(summ[m], 'r_mse_x1e3')} | "
                          f"{_paper(summ[m]['paper_r_mse_x1e3'])} |")
     lines += ["", f"### {env}: Table 2, S-MSE (x1e-3), mode coverage and model size", "",
               "| Model | S-MSE measured | S-MSE paper | smallest mode share | model size (MB) | paper size (MB) |",
@@ -117,8 +126,8 @@ def markdown_tables(results: dict) -> str:
         if m in summ:
             s = summ[m]
             size = "-" if s["model_size_mb"] is None else f"{s['model_size_mb']:.3f}"
-            lines.append(f"| {LABELS[m]} | {_fmt(s['s_mse_x1e3'], s['s_mse_x1e3_sd'])} | "
-                         f"{_paper(s['paper_s_mse_x1e3'])} | {_fmt(s['min_mode_share'], s['min_mode_share_sd'], 2)} | "
+            lines.append(f"| {LABELS[m]} | {_cell(s, 's_mse_x1e3')} | "
+                         f"{_paper(s['paper_s_mse_x1e3'])} | {_cell(s, 'min_mode_share', 2)} | "
                          f"{size} | {_paper(s['paper_model_size_mb'])} |")
     if any(summ[m].get("success") is not None for m in summ):     # tasks that step a simulator
         lines += ["", f"### {env}: prior samples in the environment, mean ± sd over {n} seed(s)", "",
@@ -126,9 +135,8 @@ def markdown_tables(results: dict) -> str:
         for m in MODELS:
             if m in summ:
                 s = summ[m]
-                lines.append(f"| {LABELS[m]} | {_fmt(s['precision'], s['precision_sd'], 2)} | "
-                             f"{_fmt(s['success'], s['success_sd'], 2)} | "
-                             f"{_fmt(s['min_mode_share'], s['min_mode_share_sd'], 2)} |")
+                lines.append(f"| {LABELS[m]} | {_cell(s, 'precision', 2)} | {_cell(s, 'success', 2)} | "
+                             f"{_cell(s, 'min_mode_share', 2)} |")
     return "\n".join(lines) + "\n"
 
 
