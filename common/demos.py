@@ -31,12 +31,13 @@ from __future__ import annotations
 import hashlib
 import numbers
 import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from common.atomic import atomic_write
 
 __all__ = [
     "ExpertSet",
@@ -300,35 +301,7 @@ def save_demos(es: ExpertSet, path) -> None:
     if es.mode_names is not None:
         arrays["mode_names"] = np.array(es.mode_names, dtype=str)
 
-    directory = path.parent if str(path.parent) else Path(".")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp_name, path)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
-    fsync_dir(directory)
-
-
-def fsync_dir(directory) -> None:
-    """Make a rename inside ``directory`` durable, where the platform allows it."""
-    try:
-        dir_fd = os.open(directory, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
+    atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
 
 def _first_nonfinite(flat: np.ndarray, starts: np.ndarray) -> tuple[int, int] | None:

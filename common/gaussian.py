@@ -10,6 +10,16 @@ def _exp(x):
     return np.exp(x) if isinstance(x, (np.ndarray, np.generic, float)) else x.exp()
 
 
+LOGVAR_RANGE = (-20.0, 5.0)
+"""Every encoder's log-variance is clamped into this range (sigma from 4.5e-5 to 12): the torch
+networks, the numpy inference the actors run, and the pose VAE."""
+
+
+def clamp_logvar(logvar):
+    lo, hi = LOGVAR_RANGE
+    return np.clip(logvar, lo, hi) if isinstance(logvar, (np.ndarray, np.generic, float)) else logvar.clamp(lo, hi)
+
+
 def reparameterize(mu, logvar, eps):
     """z = mu + sigma * eps with sigma = exp(logvar / 2): a sample of N(mu, diag(exp(logvar)))
     from standard-normal noise ``eps``, differentiable in mu and logvar."""

@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 
+from common.gaussian import clamp_logvar
+
 
 def _np_mlp(weights: dict[str, np.ndarray], prefix: str, x: np.ndarray) -> np.ndarray:
     idx = sorted({int(k[len(prefix):].split(".")[0]) for k in weights
@@ -39,7 +41,7 @@ class NumpyActorModel:
         obs = (w[..., : self.obs_dim] - self.obs_mean) / self.obs_std
         act = (w[..., self.obs_dim:] - self.act_mean) / self.act_std
         h = _np_mlp(self.w, "encoder.net.", np.concatenate([obs, act], -1).reshape(n, -1).astype(np.float32))
-        mu, logvar = h[:, : self.latent_dim], np.clip(h[:, self.latent_dim:], -20.0, 5.0)
+        mu, logvar = h[:, : self.latent_dim], clamp_logvar(h[:, self.latent_dim:])
         return mu, logvar
 
     def act(self, obs: np.ndarray, z: np.ndarray, rng: np.random.Generator | None,

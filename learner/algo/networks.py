@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.gaussian import gaussian_kl_standard, reparameterize
+from common.gaussian import clamp_logvar, gaussian_kl_standard, reparameterize
 from common.models import ModelSpec
 
 
@@ -136,7 +136,7 @@ class Discriminator(nn.Module):
         if self.head is None:
             return h.squeeze(-1), torch.zeros(h.shape[0], device=h.device)
         mu, logvar = h.chunk(2, dim=-1)
-        logvar = logvar.clamp(-20.0, 5.0)
+        logvar = clamp_logvar(logvar)
         if sample:
             if noise is None:
                 noise = torch.randn(mu.shape, generator=generator, device=mu.device)
@@ -163,7 +163,7 @@ class Encoder(nn.Module):
         act = self.act_norm(w[..., d.obs_dim:])
         h = self.net(torch.cat([obs, act], dim=-1).flatten(1))
         mu, logvar = h.chunk(2, dim=-1)
-        return mu, logvar.clamp(-20.0, 5.0)
+        return mu, clamp_logvar(logvar)
 
 
 class TrajectoryEncoder(nn.Module):
@@ -184,7 +184,7 @@ class TrajectoryEncoder(nn.Module):
         packed = nn.utils.rnn.pack_padded_sequence(x, lengths.cpu(), batch_first=True, enforce_sorted=False)
         _, h = self.gru(packed)                     # (layers * 2, n, hidden)
         mu, logvar = self.head(torch.cat([h[-2], h[-1]], dim=-1)).chunk(2, dim=-1)
-        return mu, logvar.clamp(-20.0, 5.0)
+        return mu, clamp_logvar(logvar)
 
 
 class Nets(nn.Module):

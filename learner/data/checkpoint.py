@@ -8,14 +8,13 @@ foreign file is refused with a message and the next older one is tried.
 
 from __future__ import annotations
 
-import os
 import re
 import sys
 from pathlib import Path
 
 import torch
 
-from common.demos import fsync_dir as _fsync_dir
+from common.atomic import atomic_write
 
 FORMAT = "mmgail-checkpoint-v1"
 _NAME = re.compile(r"^ckpt_(\d{8,})\.pt$")
@@ -85,18 +84,8 @@ def save_checkpoint(run_dir: str | Path, iteration: int, payload: dict, *, keep:
     d = checkpoint_dir(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     final = d / checkpoint_name(iteration)
-    tmp = d / f"{_TMP_PREFIX}{final.name}.{os.getpid()}"
     data = {**payload, "format": FORMAT, "iteration": int(iteration)}
-    try:
-        with open(tmp, "wb") as fh:
-            torch.save(data, fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    _fsync_dir(d)
+    atomic_write(final, lambda fh: torch.save(data, fh), tmp_prefix=f"{_TMP_PREFIX}{final.name}.")
     _prune(run_dir, keep, final)
     return final
 

@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from common.atomic import atomic_write_bytes
-from common.gaussian import gaussian_kl_standard, reparameterize
+from common.gaussian import clamp_logvar, gaussian_kl_standard, reparameterize
 from common.pose import POSE_DIM
 
 MANIFOLD_FILE = "manifold.pt"
@@ -52,7 +52,7 @@ class MotionVAE(nn.Module):
 
     def encode(self, poses: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mu, logvar = self.enc((poses - self.mean) / self.std).chunk(2, dim=-1)
-        return mu, logvar.clamp(-20.0, 5.0)
+        return mu, clamp_logvar(logvar)
 
     def decode(self, y: torch.Tensor) -> torch.Tensor:
         """Latent points -> poses (radians)."""

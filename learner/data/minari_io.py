@@ -47,7 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from common.demos import DemoFileError, frozen_copy, fsync_dir
+from common.atomic import fsync_dir
+from common.demos import DemoFileError, frozen_copy
 
 __all__ = [
     "RecordedDemos",

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common.atomic import atomic_write
 from common.config import TrainConfig
 from common.envs import KinematicSpec, KinematicVecEnv
 from common.gaussian import mmd2, reparameterize
@@ -485,8 +486,7 @@ def generate(run: LoadedRun, z: np.ndarray, *, steps: int | None, out_npz: Path,
     rng = np.random.default_rng(seed)
     pos = rollout_positions(run.nets, spec, z, np.repeat(start[None], len(z), axis=0), steps,
                             deterministic=run.cfg.eval_deterministic, rng=rng)
-    out_npz.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out_npz, positions=pos, z=z)
+    atomic_write(out_npz, lambda fh: np.savez(fh, positions=pos, z=z))
     figures.plot_generated(out_png, list(pos), [f"z={np.array2string(zz, precision=2)}" for zz in z],
                            f"{Path(run.cfg.env).stem}: generated trajectories")
     info = {"npz": str(out_npz), "png": str(out_png), "steps": steps, "start": start.tolist(), "z": z.tolist()}

@@ -13,8 +13,6 @@ reference set (:func:`pca_2d`); ``d == 1`` is drawn against the time step.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from contextlib import contextmanager
 from typing import Callable, Sequence
 
@@ -27,6 +25,7 @@ import numpy as np  # noqa: E402
 from matplotlib.cm import ScalarMappable  # noqa: E402
 from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
+from common.atomic import atomic_write  # noqa: E402
 from learner.eval.scores import as_trajectory_list  # noqa: E402
 
 __all__ = [
@@ -193,21 +192,10 @@ def new_figure(path, *args, **subplots_kw):
 
 def _save(fig, path) -> None:
     """Write ``fig`` as PNG to ``path`` atomically and close it."""
-    path = os.fspath(path)
-    parent = os.path.dirname(os.path.abspath(path))
-    tmp = None
     try:
-        os.makedirs(parent, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=parent, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=DPI, bbox_inches="tight")
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; figures are meant to be shared
-        os.replace(tmp, path)
-        tmp = None
+        atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=DPI, bbox_inches="tight"))
     finally:
         plt.close(fig)
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 # ---------------------------------------------------------------------------

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common.atomic import atomic_write
 from common.gaussian import reparameterize
 from common.gym_env import GymVecEnv
 from learner.eval import scores
@@ -252,9 +253,8 @@ def generate_gym(run, z: np.ndarray, *, steps: int | None, out_npz: Path, out_pn
     rng = np.random.default_rng(seed)
     z = np.atleast_2d(np.asarray(z, dtype=np.float64))
     r = rollout_gym(run.nets, run.task.spec, z, rng=rng, deterministic=run.cfg.eval_deterministic, max_steps=steps)
-    out_npz.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out_npz, observations=r.observations, actions=r.actions, lengths=r.lengths, positions=r.positions,
-             success=r.success, z=z)
+    atomic_write(out_npz, lambda fh: np.savez(fh, observations=r.observations, actions=r.actions, lengths=r.lengths,
+                                              positions=r.positions, success=r.success, z=z))
     paths = r.paths()
     labels = None if info.label is None else np.array([info.label(p) for p in paths])
     from learner.eval import figures
