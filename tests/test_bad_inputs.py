@@ -54,6 +54,15 @@ def world(tmp_path_factory):
     shutil.copytree(root / "circle", mixed)
     shutil.copy(sorted((root / "traffic" / "checkpoints").glob("ckpt_*.pt"))[-1],
                 mixed / "checkpoints" / "ckpt_00000009.pt")
+    # runs whose every checkpoint is truncated, or a pickle that holds code
+    for name in ("truncated-run", "code-run"):
+        shutil.copytree(root / "circle", root / name)
+        ckpts = sorted((root / name / "checkpoints").glob("ckpt_*.pt"))
+        for c in ckpts:
+            if name == "truncated-run":
+                c.write_bytes(c.read_bytes()[:2000])
+            else:
+                torch.save({"format": "mmgail-checkpoint-v1", "iteration": 1, "code": zipfile.ZipInfo("x")}, c)
     # the user's demo file changed after training
     changed = root / "changed-run"
     shutil.copytree(root / "mine-run", changed)
@@ -103,6 +112,9 @@ def _cases(r):
         "eval: newest checkpoint from another task": ["eval", str(r / "mixed-run")],
         "eval: demo file changed": ["eval", str(r / "changed-run")],
         "eval: not a run": ["eval", str(r / "nowhere")],
+        "eval: every checkpoint truncated": ["eval", str(r / "truncated-run")],
+        "eval: a checkpoint that holds code": ["eval", str(r / "code-run")],
+        "generate: every checkpoint truncated": ["generate", str(r / "truncated-run")],
     }
 
 
@@ -145,6 +157,9 @@ ABOUT = {  # a word of each case's message, so that the one line is about the ca
     'eval: newest checkpoint from another task': 'does not belong',
     'eval: demo file changed': 'training demonstrations',
     'eval: not a run': 'no such run',
+    'eval: every checkpoint truncated': 'truncated',
+    'eval: a checkpoint that holds code': 'not a plain weights file',
+    'generate: every checkpoint truncated': 'truncated',
 }
 
 

@@ -165,8 +165,9 @@ def test_all_broken_raises(tmp_path):
     warn = Collect()
     with pytest.raises(CheckpointError, match="no usable checkpoint") as e:
         load_latest(tmp_path, warn=warn)
-    assert "ckpt_00000001.pt" in str(e.value) and "ckpt_00000002.pt" in str(e.value)
-    assert len(warn.msgs) == 2
+    msg = str(e.value)
+    assert "\n" not in msg and "ckpt_00000002.pt: not a checkpoint" in msg and "1 older one(s) refused" in msg
+    assert warn.msgs == []          # said once, in the error, not also as warnings
 
 
 def test_no_checkpoints_raises(tmp_path):
@@ -211,8 +212,19 @@ def test_foreign_non_dict_refused(tmp_path):
 def test_random_bytes_refused(tmp_path):
     p = _place(tmp_path, 4)
     p.write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
         read_checkpoint(p)
+
+
+def test_truncated_and_empty_checkpoints_say_so_in_one_line(tmp_path):
+    good = save_checkpoint(tmp_path, 1, {"w": torch.zeros(100)}, keep=5)
+    data = good.read_bytes()
+    for it, content, why in ((2, data[: len(data) // 2], "truncated"), (3, b"", "empty")):
+        p = _place(tmp_path, it)
+        p.write_bytes(content)
+        with pytest.raises(CheckpointError) as e:
+            read_checkpoint(p)
+        assert str(e.value).startswith(f"{p}: ") and why in str(e.value) and "\n" not in str(e.value)
 
 
 def test_missing_path_refused(tmp_path):
@@ -233,8 +245,9 @@ def test_arbitrary_objects_refused_by_weights_only(tmp_path):
     # a file with the right format key but a pickled Python object: weights_only must refuse
     p = _place(tmp_path, 6)
     torch.save({"format": FORMAT, "iteration": 6, "obj": NotAllowed(3)}, p)
-    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+    with pytest.raises(CheckpointError, match="not a plain weights file") as e:
         read_checkpoint(p)
+    assert "\n" not in str(e.value) and str(e.value).startswith(str(p))
 
 
 # ---------------------------------------------------------------------------- payload round trip

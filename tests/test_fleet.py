@@ -59,7 +59,7 @@ def make_fleet(max_restarts: int = 3) -> tuple[Fleet, FakeRay, list[str]]:
     fleet._new = new
     fleet.handles = [new(0), new(1)]
     fleet.inflight, fleet.restarts, fleet.replacements = {}, 0, 0
-    fleet.pids, fleet.failures, fleet.streak, fleet.nodes = {}, {}, {}, {}
+    fleet.pids, fleet.failures, fleet.streak, fleet.nodes, fleet.death_counted = {}, {}, {}, {}, {}
     return fleet, ray, logs
 
 
@@ -71,8 +71,8 @@ def call(fleet: Fleet, ray: FakeRay, i: int, result, n=[0]) -> None:
     fleet.poll()
 
 
-def ok(i: int) -> dict:
-    return {"pid": 100 + i, "node": None, "actor": i}
+def ok(i: int, pid: int | None = None) -> dict:
+    return {"pid": 100 + i if pid is None else pid, "node": None, "actor": i}
 
 
 def test_calls_failing_while_an_actor_restarts_are_one_death():
@@ -82,7 +82,7 @@ def test_calls_failing_while_an_actor_restarts_are_one_death():
     call(fleet, ray, 0, ray.exceptions.ActorUnavailableError("restarting"))
     call(fleet, ray, 0, ray.exceptions.ActorUnavailableError("restarting"))
     assert fleet.restarts == 1 and fleet.counter["0"] == 1 and fleet.replacements == 0
-    assert "not counted again" in logs[-1]
+    assert "unavailable" in logs[-1] and "trying again" in logs[-1]
     call(fleet, ray, 0, ok(0))                      # back: the next failure is a new death
     call(fleet, ray, 0, ray.exceptions.RayActorError("died again"))
     call(fleet, ray, 1, ray.exceptions.RayActorError("other actor"))
@@ -116,3 +116,45 @@ def test_a_rollout_that_raises_is_not_a_death():
     fleet, ray, logs = make_fleet()
     call(fleet, ray, 0, ray.exceptions.RayTaskError("bug in rollout"))
     assert fleet.restarts == 0 and fleet.replacements == 0 and "rollout raised" in logs[-1]
+
+
+def test_unavailable_alone_is_not_a_restart():
+    """Under load Ray may call a live actor unavailable for a moment: its next answer comes from
+    the same process, and nothing is counted."""
+    fleet, ray, logs = make_fleet()
+    call(fleet, ray, 0, ok(0))
+    for _ in range(2):
+        call(fleet, ray, 0, ray.exceptions.ActorUnavailableError("busy"))
+    call(fleet, ray, 0, ok(0))
+    call(fleet, ray, 0, ray.exceptions.ActorUnavailableError("busy again"))
+    call(fleet, ray, 0, ok(0))
+    assert fleet.restarts == 0 and fleet.counter == Counter() and fleet.replacements == 0
+
+
+def test_a_restart_seen_only_as_unavailable_counts_once_by_its_new_process():
+    fleet, ray, logs = make_fleet()
+    call(fleet, ray, 0, ok(0, pid=500))
+    call(fleet, ray, 0, ray.exceptions.ActorUnavailableError("restarting"))
+    call(fleet, ray, 0, ok(0, pid=501))            # back in a new process: that was a restart
+    assert fleet.restarts == 1 and fleet.counter["0"] == 1 and "new process" in logs[-1]
+    call(fleet, ray, 0, ok(0, pid=501))
+    assert fleet.restarts == 1
+
+
+def test_a_death_and_its_new_process_count_once():
+    fleet, ray, logs = make_fleet()
+    call(fleet, ray, 1, ok(1, pid=600))
+    call(fleet, ray, 1, ray.exceptions.RayActorError("killed"))
+    call(fleet, ray, 1, ray.exceptions.ActorUnavailableError("restarting"))
+    call(fleet, ray, 1, ok(1, pid=601))
+    assert fleet.restarts == 1 and fleet.counter == Counter({"1": 1})
+
+
+def test_an_actor_that_stays_unavailable_is_replaced_and_counted_once():
+    fleet, ray, logs = make_fleet()
+    call(fleet, ray, 0, ok(0, pid=700))
+    for _ in range(REPLACE_AFTER_STREAK):
+        call(fleet, ray, 0, ray.exceptions.ActorUnavailableError("gone quiet"))
+    assert fleet.replacements == 1 and fleet.restarts == 1 and fleet.handles[0] == "actor0-gen2"
+    call(fleet, ray, 0, ok(0, pid=701))            # the replacement's first answer: not another restart
+    assert fleet.restarts == 1

@@ -8,8 +8,10 @@ foreign file is refused with a message and the next older one is tried.
 
 from __future__ import annotations
 
+import pickle
 import re
 import sys
+import zipfile
 from pathlib import Path
 
 import torch
@@ -90,11 +92,31 @@ def save_checkpoint(run_dir: str | Path, iteration: int, payload: dict, *, keep:
     return final
 
 
+def _why_unreadable(path: Path, exc: Exception) -> str:
+    """One line for what torch.load refused (its own messages run to ten lines), from the file."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+        complete_zip = zipfile.is_zipfile(path)
+    except OSError as e:
+        return f"cannot be read ({e.strerror or type(e).__name__})"
+    if not head:
+        return "empty (truncated: a write that never finished?)"
+    if head == b"PK\x03\x04" and not complete_zip:
+        return "truncated (the archive ends before its directory)"
+    if complete_zip and (isinstance(exc, pickle.UnpicklingError) or "Weights only" in str(exc)):
+        return "not a plain weights file (it holds code or Python objects; checkpoints load with weights_only)"
+    if not complete_zip:
+        return "not a checkpoint (not a torch archive)"
+    first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
+    return f"not a readable checkpoint ({type(exc).__name__}{': ' + first if first else ''})"
+
+
 def read_checkpoint(path: Path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # truncated, corrupt or not a torch file at all
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    except Exception as exc:  # truncated, corrupt, a pickle with code, or not a torch file at all
+        raise CheckpointError(f"{path}: {_why_unreadable(path, exc)}") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not an mmgail checkpoint (format {data.get('format') if isinstance(data, dict) else type(data).__name__!r})")
     return data
@@ -108,10 +130,14 @@ def load_latest(run_dir: str | Path, *, warn=lambda msg: print(msg, file=sys.std
     errors = []
     for p in reversed(paths):
         try:
-            return p, read_checkpoint(p)
+            data = read_checkpoint(p)
         except CheckpointError as exc:
             errors.append(str(exc))
-            warn(f"warning: skipping checkpoint: {exc}")
-    raise CheckpointError(f"{run_dir}: no usable checkpoint:\n  " + "\n  ".join(errors))
+            continue
+        for e in errors:        # said once each, and only when an older checkpoint is used instead
+            warn(f"warning: skipping checkpoint {e}")
+        return p, data
+    more = f"; {len(errors) - 1} older one(s) refused too" if len(errors) > 1 else ""
+    raise CheckpointError(f"no usable checkpoint in {run_dir}: {errors[0]}{more}")
 
 

@@ -34,6 +34,7 @@ class Fleet:
         self.pids: dict[int, int] = {}
         self.failures: dict[int, int] = {}   # deaths counted since the actor was (re)created
         self.streak: dict[int, int] = {}     # calls failed in a row since its last good answer
+        self.death_counted: dict[int, bool] = {}   # a restart counted since its last good answer
         self.nodes: dict[int, str | None] = {}
 
     def _new(self, i: int):
@@ -61,10 +62,11 @@ class Fleet:
             i, _ = self.inflight.pop(ref)
             try:
                 ack = self.ray.get(ref)
-                self.pids[i] = ack["pid"]
-                self.nodes[i] = ack.get("node")
-                self.streak[i] = 0
+                self._answered(i, ack)
                 acks.append(ack)
+            except self.ray.exceptions.ActorUnavailableError:
+                self._unavailable(i)
+                failed.append(i)
             except self.ray.exceptions.RayActorError as exc:
                 self._failed(i, f"actor {i} died ({type(exc).__name__})")
                 failed.append(i)
@@ -84,30 +86,60 @@ class Fleet:
                 failed.append(i)
         return acks, failed
 
-    def _failed(self, i: int, why: str) -> None:
+    def _answered(self, i: int, ack: dict) -> None:
+        """A good answer. One that comes from a new process although no death was seen (the
+        calls in between only said "unavailable") is the restart, counted now."""
+        before = self.pids.get(i)
+        if before is not None and ack["pid"] != before and not self.death_counted.get(i):
+            self._count_restart(i)
+            self.log(f"actor {i} answered from a new process (pid {before} -> {ack['pid']}): counted as a restart")
+        self.pids[i] = ack["pid"]
+        self.nodes[i] = ack.get("node")
+        self.streak[i] = 0
+        self.death_counted[i] = False
+
+    def _count_restart(self, i: int) -> None:
+        self.restarts += 1
+        self.tel.actor_restarts.labels(actor=str(i)).inc()
+        self.failures[i] = self.failures.get(i, 0) + 1
+        self.death_counted[i] = True
+
+    def _unavailable(self, i: int) -> None:
+        """Ray says the actor is temporarily unavailable (restarting, or unreachable under load):
+        not a death by itself. It counts toward the streak that gets a silent actor replaced."""
+        self.streak[i] = self.streak.get(i, 0) + 1
+        if self.streak[i] >= REPLACE_AFTER_STREAK:
+            self._failed(i, f"actor {i} unavailable", count=False)
+        else:
+            self.log(f"actor {i} unavailable (call {self.streak[i]} in a row); trying again")
+
+    def _failed(self, i: int, why: str, *, count: bool = True) -> None:
         """A failed call of actor ``i``. Only the first failure after a good answer counts as a
         death (``actors/restarts``): calls that fail again while Ray is still restarting it are
         the same death. Ray restarts an actor ``max_restarts`` times; after that, or after
         ``REPLACE_AFTER_STREAK`` failed calls in a row, it is replaced by a new actor (same
         index, fresh restart budget)."""
-        streak = self.streak.get(i, 0) + 1
+        streak = self.streak.get(i, 0) + (1 if count else 0)
         self.streak[i] = streak
-        if streak == 1:
-            self.restarts += 1
-            self.tel.actor_restarts.labels(actor=str(i)).inc()
-            self.failures[i] = self.failures.get(i, 0) + 1
-        if self.failures[i] > self.cfg.max_restarts or streak >= REPLACE_AFTER_STREAK:
+        first = count and not self.death_counted.get(i)
+        if first:
+            self._count_restart(i)
+        if self.failures.get(i, 0) > self.cfg.max_restarts or streak >= REPLACE_AFTER_STREAK:
             try:
                 self.ray.kill(self.handles[i], no_restart=True)
             except Exception:
                 pass
+            if not self.death_counted.get(i):
+                self._count_restart(i)      # the replacement is the restart
             self.handles[i] = self._new(i)
             self.failures[i] = 0
             self.streak[i] = 0
+            self.death_counted[i] = False   # a fresh actor: its own first death counts
+            self.pids.pop(i, None)          # and its first answer is not a restart
             self.replacements += 1
             self.log(f"{why}; out of Ray restarts, replaced by a new actor" if streak == 1 else
                      f"{why}; {streak} calls failed in a row, replaced by a new actor")
-        elif streak == 1:
+        elif first:
             self.log(f"{why}; Ray restarts it ({self.failures[i]}/{self.cfg.max_restarts})")
         else:
             self.log(f"{why} again while restarting (call {streak} in a row; not counted again)")
