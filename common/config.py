@@ -269,6 +269,9 @@ class TrainConfig:
                                    lo=0, lo_open=True, hi=1, area="evaluation")
     eval_deterministic: bool = _f(True, "Evaluate and generate with the policy mean (no action noise).",
                                   area="evaluation")
+    eval_interpolation_codes: int = _f(11, "Codes on the segment between two modes' mean codes that `mmgail "
+                                       "eval` rolls out per pair of modes (ends included) to measure how the "
+                                       "behaviour changes between them.", lo=2, hi=1000, area="evaluation")
 
     def __post_init__(self) -> None:
         for f in fields(self):

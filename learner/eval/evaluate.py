@@ -301,9 +301,62 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     if figures_dir is not None:
         paths = _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, figures_dir, rng)
         result["figures"] = [_rel(f, run.run_dir) for f in paths]
+    if means is not None and names is not None and len(np.unique(wmodes)) >= 2:
+        # its own random stream, after everything else: the numbers above do not move
+        result.update(interpolation_report(run, means, wmodes, names, starts, held.modes, low, high,
+                                           rng=np.random.default_rng([seed, 2026]), figures_dir=figures_dir))
     if "interpolation" in result and "figures" in result["interpolation"]:
         result["interpolation"]["figures"] = [_rel(f, run.run_dir) for f in result["interpolation"]["figures"]]
     return result
+
+
+def interpolation_report(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, names: list[str],
+                         starts: np.ndarray, traj_modes: np.ndarray, low, high, *, rng: np.random.Generator,
+                         figures_dir: Path | None = None) -> dict:
+    """``interpolation_pairs`` (one record per pair of modes: codes, progress, the task's
+    features, their smoothness) and ``interpolation_summary`` (the worst pair), see
+    :mod:`learner.eval.interpolation`; one figure per pair. Rollouts start where mode a's first
+    held-out trajectory starts; on motion they run twice the training horizon, which the cadence
+    needs, and are decoded."""
+    from learner.data.task import task_module
+    cfg, task, spec = run.cfg, run.task, run.task.spec
+    mod = task_module(cfg.env)
+    features = getattr(mod, "interpolation_features", None)
+    primary = getattr(mod, "interpolation_primary", getattr(mod, "INTERPOLATION_PRIMARY", None))
+    steps, rspec = spec.max_steps, spec
+    if task.motion is not None:
+        from learner.eval.motion_out import cadence_hz, episode_length
+        steps = 2 * spec.max_steps
+        rspec = dataclasses.replace(spec, max_steps=steps)
+
+        def cadence(points):
+            c = cadence_hz(task.motion.to_poses(points[:episode_length(points)]), task.motion.fps)
+            return {"cadence_hz": float("nan") if c is None else float(c)}
+        features, primary = cadence, "cadence_hz"
+    pairs_out, k = [], cfg.eval_interpolation_codes
+
+    def make_rollout(start):
+        return lambda z: rollout_positions(run.nets, rspec, z, np.repeat(start[None], len(z), axis=0), steps,
+                                           deterministic=cfg.eval_deterministic, rng=rng)
+    from learner.eval import interpolation as itp
+    for a, b in itp.mode_pairs(names, np.unique(wmodes)):
+        start = starts[np.flatnonzero(traj_modes == a)[0]]
+        keep = (wmodes == a) | (wmodes == b)
+        pairs_out += itp.interpolate_pairs(means[keep], wmodes[keep], names, k=k, rollout=make_rollout(start),
+                                           normalize=lambda p: scores.normalize(p, low, high), features=features)
+    paths = []
+    for rec in pairs_out:
+        pos = rec.pop("_positions")
+        if figures_dir is not None:
+            p = Path(figures_dir) / f"fig7_interpolation_{rec['from']}_{rec['to']}.png"
+            prog = rec["progress_smoothness"]["largest_step_share"]
+            figures.plot_interpolation(p, list(pos), rec["alpha"],
+                                       f"{Path(cfg.env).stem}: {rec['from']} -> {rec['to']} (largest step "
+                                       f"{'-' if prog is None else f'{prog:.2f}'} of the change)",
+                                       z1=np.asarray(rec["z"][0]), z2=np.asarray(rec["z"][-1]))
+            paths.append(_rel(p, run.run_dir))
+            rec["figure"] = paths[-1]
+    return {"interpolation_pairs": pairs_out, "interpolation_summary": itp.summary(pairs_out, primary)}
 
 
 def aggregate_posterior(mu: np.ndarray, logvar: np.ndarray, rng: np.random.Generator) -> dict:

@@ -47,5 +47,19 @@ def expert_actions(mode: int, positions: np.ndarray, phase: np.ndarray) -> tuple
     return a * np.array([1.0, flip]), phase
 
 
+INTERPOLATION_PRIMARY = "exit_heading"
+
+
+def interpolation_features(points: np.ndarray, last: int = 5) -> dict[str, float]:
+    """The heading (radians, atan2; 0 straight on, positive to the left) of the mean of the last
+    ``last`` steps that moved."""
+    steps = np.diff(np.asarray(points, dtype=np.float64), axis=0)
+    moved = steps[np.linalg.norm(steps, axis=1) > 1e-9]
+    if len(moved) == 0:
+        return {"exit_heading": float("nan")}
+    d = moved[-last:].mean(0)
+    return {"exit_heading": float(np.arctan2(d[1], d[0]))}
+
+
 def load(cfg, run_dir=None, *, log=print, must_have_manifold: bool = False):
     return scripted.load_scripted(sys.modules[__name__], cfg, run_dir, log=log)
