@@ -52,6 +52,7 @@ TABLES = (
     ), ("s_mse", "r_mse", "precision", "min_share"), digits=4),
     Table("maze3", "maze3", (
         Row("defaults, 3,000 iterations", "results_maze3.json", "landed_defaults"),
+        Row("the same runs continued to 4,500 iterations", "results_maze3.json", "continued_to_4500"),
     ), ("s_mse", "r_mse", "precision", "success", "min_share")),
     Table("motion", "motion", (
         Row("the paper's configuration, one seed (`docs/paper.toml`; today's defaults not run yet)",
