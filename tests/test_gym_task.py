@@ -70,6 +70,12 @@ def test_maze3_trains_and_reports_routes_success_and_positions(tmp_path, capsys)
     assert res["precision_rule"] == "path distance <= 0.25" and 0 <= res["success"] <= 1
     assert res["reconstruction_starts"] == "recorded reset seeds"
     assert {"fig_prior_samples.png", "fig_heldout.png"} <= {Path(f).name for f in res["figures"]}
+    pairs = res["interpolation_pairs"]      # every pair of routes, on progress (no task feature)
+    assert [(p["from"], p["to"]) for p in pairs] == [("top", "middle"), ("top", "bottom"), ("middle", "bottom")]
+    for p in pairs:
+        assert len(p["progress"]) == len(p["modes"]) == len(p["success"]) == 11
+        assert p["progress"][0] == 0.0 and p["progress"][-1] == 1.0 and (run / p["figure"]).is_file()
+    assert res["interpolation_summary"]["measured_on"] == ["progress"] * 3
     assert main(["generate", str(run), "--samples", "4", "--length", "40"]) == 0
     info = json.loads(capsys.readouterr().out)
     g = np.load(info["npz"])

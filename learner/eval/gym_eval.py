@@ -212,7 +212,46 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
             result["silhouette"] = scores.silhouette(codes[0], held.modes[wtraj])
     if figures_dir is not None:
         result["figures"] = [rel(p, run.run_dir) for p in _figures(run, paths, labels, names, held, figures_dir, codes)]
+    if codes is not None and names and held.modes is not None and len(np.unique(held.modes)) > 1:
+        result.update(_interpolation(run, codes[0], held.modes[wtraj], list(names), low, high, figures_dir,
+                                     np.random.default_rng([seed, 2027])))
     return result
+
+
+def _interpolation(run, means, wmodes, names, low, high, figures_dir, rng) -> dict:
+    """Interpolation between every pair of modes (:mod:`learner.eval.interpolation`): the codes of
+    a pair all start from one reset; progress on the task's positions (an episode that ended is
+    held at its last point), the route of each rollout where the task labels routes."""
+    from learner.eval import interpolation as itp
+    cfg, info, spec = run.cfg, run.task.gym, run.task.spec
+    k = cfg.eval_interpolation_codes
+    records = []
+    for a, b in itp.mode_pairs(names, np.unique(wmodes)):
+        reset = int(rng.integers(2**31))
+        got = {}
+
+        def rollout(z):
+            r = rollout_gym(run.nets, spec, z, rng=rng, deterministic=cfg.eval_deterministic,
+                            seeds=np.full(len(z), reset))
+            got["r"] = r
+            return np.stack([scores.align(p, r.positions.shape[1]) for p in r.paths()])
+        keep = (wmodes == a) | (wmodes == b)
+        rec = itp.interpolate_pairs(means[keep], wmodes[keep], names, k=k, rollout=rollout,
+                                    normalize=lambda p: scores.normalize(p, low, high), features=None)[0]
+        rec.pop("_positions")
+        r = got["r"]
+        rec["success"] = r.success.astype(bool).tolist()
+        route = None if info.label is None else np.array([info.label(p) for p in r.paths()])
+        if route is not None:
+            rec["modes"] = [names[m] if m >= 0 else "none" for m in route]
+        if figures_dir is not None:
+            from learner.eval import figures
+            out = Path(figures_dir) / f"fig7_interpolation_{rec['from']}_{rec['to']}.png"
+            figures.plot_paths(out, r.paths(), route, names, info.draw_background,
+                               f"{cfg.env}: {rec['from']} -> {rec['to']}, {k} codes")
+            rec["figure"] = str(out.relative_to(run.run_dir)) if out.is_relative_to(run.run_dir) else str(out)
+        records.append(rec)
+    return {"interpolation_pairs": records, "interpolation_summary": itp.summary(records, None)}
 
 
 def _balanced(modes: np.ndarray | None, n: int) -> np.ndarray:
