@@ -89,3 +89,8 @@ def test_eval_reports_every_pair_of_modes(tmp_path, capsys):
         assert (out / p["figure"]).is_file()
     assert res["interpolation_summary"]["pairs"] == 3
     assert len(res["interpolation_summary"]["measured_on"]) == 3
+    # codes with negative components on the command line, in both positions
+    assert main(["generate", str(out), "--interpolate", "-0.97,-0.17", "-0.25,0.89", "--steps", "3",
+                 "--length", "10"]) == 0
+    z = np.load(json.loads(capsys.readouterr().out)["npz"])["z"]
+    np.testing.assert_allclose(z, [[-0.97, -0.17], [-0.61, 0.36], [-0.25, 0.89]])
