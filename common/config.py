@@ -351,6 +351,22 @@ class TrainConfig:
     def replace(self, **changes: Any) -> "TrainConfig":
         return dataclasses.replace(self, **changes)
 
+    def with_absolute_paths(self) -> "TrainConfig":
+        """The same config with the files it names made absolute (a demonstration ``.npz`` as
+        ``env``, a ``demos`` path, a ``motion_source`` file or directory), so that a run's
+        ``config.toml`` finds its data from any working directory. Names that are not paths
+        here (a task name, a Minari dataset id: no '/' and no ``.npz``, ``procedural``) stay."""
+        changes = {}
+        for key in ("env", "demos", "motion_source"):
+            value = getattr(self, key)
+            if not value or value == "procedural" or Path(value).is_absolute():
+                continue
+            looks_like_path = value.endswith(".npz") or "/" in value or value.startswith(".")
+            if (key == "env" and value.endswith(".npz")) or (key == "demos" and looks_like_path) or \
+                    (key == "motion_source" and Path(value).exists()):
+                changes[key] = str(Path(value).resolve())
+        return dataclasses.replace(self, **changes) if changes else self
+
     @property
     def batch_size(self) -> int:
         return self.actors * self.envs_per_actor * self.horizon

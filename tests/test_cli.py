@@ -224,3 +224,27 @@ def test_a_second_sigterm_stops_a_long_iteration_at_once(tmp_path):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+def test_a_run_on_a_relative_npz_works_from_any_directory(tmp_path, capsys, monkeypatch):
+    data = tmp_path / "data"
+    data.mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert main(["demos", "--env", "circle", "--per-mode", "4", "--out", "data/train.npz"]) == 0
+    assert main(["train", "--env", "data/train.npz", "--out", "runs/mine", "--iterations", "2", *TINY]) == 0
+    saved = (tmp_path / "runs" / "mine" / "config.toml").read_text()
+    assert f'env = "{data / "train.npz"}"' in saved          # stored resolved, not as typed
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    capsys.readouterr()
+    assert main(["eval", str(tmp_path / "runs" / "mine"), "--no-figures"]) == 0
+    assert json.loads(capsys.readouterr().out)["iteration"] == 2
+    assert main(["generate", str(tmp_path / "runs" / "mine"), "--samples", "2", "--length", "5"]) == 0
+    assert main(["train", "--resume", str(tmp_path / "runs" / "mine"), "--iterations", "3"]) == 0
+    # a moved file: one clear line naming it
+    (data / "train.npz").rename(data / "moved.npz")
+    capsys.readouterr()
+    assert main(["eval", str(tmp_path / "runs" / "mine"), "--no-figures"]) == 2
+    err = capsys.readouterr().err
+    assert str(data / "train.npz") in err and len(err.strip().splitlines()) == 1

@@ -80,7 +80,8 @@ def cmd_train(args) -> int:
         cfg = TrainConfig.load(args.config, args.set, env=args.env, demos=args.demos, iterations=args.iterations,
                                seed=args.seed, runtime=args.runtime, actors=args.actors,
                                metrics_port=args.metrics_port, mode=args.mode,
-                               motion_manifold=False if args.no_manifold else None, model=args.model)
+                               motion_manifold=False if args.no_manifold else None, model=args.model
+                               ).with_absolute_paths()
         from learner.data.task import run_name, task_module
         if args.no_manifold and not getattr(task_module(cfg.env), "HAS_MANIFOLD", False):
             raise UserError(f"--no-manifold applies to a task with a pose manifold (motion), not {cfg.env!r}")

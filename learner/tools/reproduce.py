@@ -174,7 +174,7 @@ def reproduce(*, env: str, seeds: int, out: Path, sets: list[str], runtime: str 
     jobs = [(m, k) for m in models for k in range(seeds)]
     t0 = time.perf_counter()
     for j, (model, seed) in enumerate(jobs):
-        cfg = TrainConfig.load(None, sets, env=env, model=model, seed=seed, runtime=runtime)
+        cfg = TrainConfig.load(None, sets, env=env, model=model, seed=seed, runtime=runtime).with_absolute_paths()
         run_dir = out / f"{model}-seed{seed}"
         log(f"== reproduce {env}: {j + 1}/{len(jobs)} {LABELS[model]} seed {seed} "
             f"[{time.perf_counter() - t0:.0f} s elapsed]")
