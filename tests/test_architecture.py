@@ -16,7 +16,7 @@ from common.expert_arrays import build_expert_arrays
 from common.gaussian import mmd2, reparameterize
 from common.models import MODEL_NAMES, REGISTRY, model_spec
 from learner.algo import losses
-from learner.algo.learner import Learner
+from tests.learner_helper import Learner
 from learner.algo.terms import StepContext
 from learner.data.task import load_task
 
@@ -298,7 +298,7 @@ def test_a_failing_compiler_falls_back_to_the_plain_step(monkeypatch):
 
 
 def test_grouped_clip_equals_clip_grad_norm_per_group():
-    from learner.algo.learner import _clip_grads
+    from learner.algo.steps import _clip_grads
     torch.manual_seed(0)
     groups = [[torch.nn.Parameter(torch.randn(5, 3)) for _ in range(3)], [torch.nn.Parameter(torch.randn(4))]]
     ref = [[torch.nn.Parameter(p.detach().clone()) for p in g] for g in groups]
@@ -398,7 +398,7 @@ def test_non_finite_weights_are_never_checkpointed(tmp_path):
     s = TrainingSession.open(cfg, tmp_path / "run", resume=False, runtime="inline", log=said.append)
     good = s.checkpoint(1)
     with torch.no_grad():
-        s.learner.nets.policy.log_std.fill_(float("nan"))
+        s.state.nets.policy.log_std.fill_(float("nan"))
     with pytest.raises(NonFiniteWeightsError, match="policy.log_std"):
         s.checkpoint(2)
     s.finish(2)                               # the final checkpoint is refused too, with a message
@@ -409,7 +409,7 @@ def test_non_finite_weights_are_never_checkpointed(tmp_path):
 def test_mean_stats_and_finite_check_against_naive_values():
     """Per-key means over the steps that have the key (tensors and floats alike, in float64), and
     the finiteness check of losses and norms."""
-    from learner.algo.learner import _finite, _mean_stats
+    from learner.algo.steps import _finite, _mean_stats
     steps = [{"a": torch.tensor(1.0), "b": torch.tensor(0.1)},
              {"a": torch.tensor(2.5), "c": 4.0},
              {"a": torch.tensor([3.0]), "b": torch.tensor(0.2, dtype=torch.float64), "c": 1}]

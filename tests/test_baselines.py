@@ -13,7 +13,7 @@ from common.config import TrainConfig
 from common.expert_arrays import build_expert_arrays
 from learner.data.task import load_task
 from learner.algo.adversarial import policy_windows
-from learner.algo.learner import Learner
+from tests.learner_helper import Learner
 
 SMALL = dict(env="traffic", demos_per_mode=16, actors=2, horizon=64, minibatch=32, disc_minibatch=64,
              eval_trajectories=6, eval_samples=6, metrics_port=-1)
@@ -106,8 +106,12 @@ def test_bc_models_reduce_their_nll(model, steps):
     assert last["loss/bc_nll"] < first - 0.3, (first, last["loss/bc_nll"])
     if model == "cvae-bc":
         assert "loss/cvae_kl" in last
-    with pytest.raises(RuntimeError, match="not trained by behaviour cloning"):
-        _setup("gail")[3].bc_step()
+    # each model gets the trainer of its registry row, and only that one's method
+    from learner.algo.adversarial_trainer import AdversarialTrainer
+    from learner.algo.bc import BCTrainer
+    assert isinstance(learner.trainer, BCTrainer) and not hasattr(learner.trainer, "update")
+    gail = _setup("gail")[3].trainer
+    assert isinstance(gail, AdversarialTrainer) and not hasattr(gail, "step")
 
 
 def test_model_sizes_count_the_models_networks():
@@ -183,11 +187,11 @@ def test_a_diverged_seed_counts_in_the_tables():
 
 def test_reproduce_resumes_after_interruption(tmp_path, monkeypatch):
     from learner.tools import reproduce as rp
-    from learner.algo.learner import Learner as L
+    from learner.algo.bc import BCTrainer as L
     sets = [f"{k}={v}" for k, v in SMALL.items() if k != "env"] + ["bc_iterations=30", "checkpoint_every=5",
                                                                    "log_every=1000"]
     out = tmp_path / "rep"
-    real = L.bc_step
+    real = L.step
     calls = {"n": 0}
 
     def flaky(self):
@@ -196,12 +200,12 @@ def test_reproduce_resumes_after_interruption(tmp_path, monkeypatch):
             raise KeyboardInterrupt
         return real(self)
 
-    monkeypatch.setattr(L, "bc_step", flaky)
+    monkeypatch.setattr(L, "step", flaky)
     with pytest.raises(KeyboardInterrupt):
         rp.reproduce(env="traffic", seeds=1, out=out, sets=sets, runtime="inline", address=None,
                      models=("bc",), log=lambda m: None)
     assert rp._trained_to(out / "bc-seed0") == 12 and not (out / "bc-seed0" / "eval.json").exists()
-    monkeypatch.setattr(L, "bc_step", real)
+    monkeypatch.setattr(L, "step", real)
     logs: list[str] = []
     res = rp.reproduce(env="traffic", seeds=1, out=out, sets=sets, runtime="inline", address=None,
                        models=("bc",), log=logs.append)

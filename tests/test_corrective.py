@@ -12,7 +12,7 @@ from learner.data.task import generate_experts
 from common.envs import KinematicSpec
 from learner.data.tasks.circle import spec as circle_spec
 from common.expert_arrays import ExpertArrays, build_expert_arrays
-from learner.algo.learner import Learner
+from tests.learner_helper import Learner
 from learner.algo.sampler import ExpertSampler
 from learner.algo.terms import CorrectiveTerm, StepContext, corrective_actions, expert_moves
 

@@ -108,7 +108,8 @@ def test_truncated_ends_carry_their_final_observation_and_are_bootstrapped(tmp_p
     from actors.worker import RolloutWorker
     from common.config import TrainConfig
     from common.expert_arrays import build_expert_arrays
-    from learner.algo.learner import Learner, RolloutBatch
+    from tests.learner_helper import Learner
+    from learner.algo.batch import RolloutBatch
     from learner.data.task import load_task
     demos = _pendulum_npz(tmp_path / "p.npz")
     cfg = TrainConfig.load(None, ["env=gym:Pendulum-v1", f"demos={demos}", "max_steps=5", "actors=3", "horizon=12",
@@ -187,7 +188,7 @@ def test_bootstrap_terminations_reports_every_end_for_bootstrapping():
                    env=spec.name, source="t", observations=obs)
     x = build_expert_arrays(es, window=2, history=1)
     from common.config import TrainConfig
-    from learner.algo.learner import build_nets
+    from learner.algo.state import build_nets
     nets = build_nets(TrainConfig(window=2, metrics_port=-1), spec, x)
     weights = {k: v.detach().numpy() for k, v in nets.state_dict().items()}
     for boot, want in ((False, 0), (True, 3)):

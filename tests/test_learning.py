@@ -7,7 +7,7 @@ from learner.data.task import generate_experts
 from learner.data.tasks.circle import spec as circle_spec
 from learner.eval import scores
 from common.expert_arrays import build_expert_arrays
-from learner.algo.learner import Learner
+from tests.learner_helper import Learner
 
 
 def _silhouette(learner, arrays, modes_of_traj, rng):

@@ -144,7 +144,7 @@ def test_real_rollouts_are_plausible_under_the_task_bounds(env):
     from common.config import TrainConfig
     from common.expert_arrays import build_expert_arrays
     from common.wire import WireSpec, decode_rollout
-    from learner.algo.learner import Learner
+    from tests.learner_helper import Learner
     from learner.data.task import load_task
     from learner.runtime.stream import plausibility_bounds
     cfg = TrainConfig(env=env, demos_per_mode=8, eval_trajectories=3)

@@ -7,7 +7,7 @@ from common.config import TrainConfig
 from learner.data.task import generate_experts
 from learner.data.tasks.traffic import spec as traffic_spec
 from common.expert_arrays import build_expert_arrays
-from learner.algo.learner import Learner
+from tests.learner_helper import Learner
 
 
 def _setup(num_envs=3):
@@ -104,7 +104,7 @@ def test_prior_episodes_code_a_share_of_episodes_from_the_prior():
     np.testing.assert_allclose(logp.numpy(), r.logp.reshape(-1), rtol=1e-4, atol=1e-4)
 
     # the learner recomputes the same codes: z = eps on prior rows, and counts them
-    from learner.algo.learner import RolloutBatch
+    from learner.algo.batch import RolloutBatch
     b = RolloutBatch.stack([r], traffic_spec(), arrays)
     assert torch.equal(b.prior, torch.from_numpy(prior))
     with torch.no_grad():

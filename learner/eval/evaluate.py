@@ -34,7 +34,7 @@ from learner.data.checkpoint import CheckpointError, load_latest
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.data.task import Task, load_task
 from learner.algo.averaging import averaged_state
-from learner.algo.learner import build_nets
+from learner.algo.state import build_nets
 
 MAX_BATCH = 8192  # rollouts stepped together
 

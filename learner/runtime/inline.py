@@ -2,7 +2,7 @@
 
 This is the debugging mode and what most tests use. It wires the same components as the Ray
 runtime: :class:`actors.worker.RolloutWorker` for rollouts and
-:class:`learner.algo.learner.Learner` for updates, through the same run loop.
+:class:`learner.algo.adversarial_trainer.AdversarialTrainer` for updates, through the same run loop.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ class InlineRunner(RunnerHooks):
 
     def __init__(self, s: TrainingSession) -> None:
         cfg = s.cfg
-        self.cfg, self.learner = cfg, s.learner
+        self.cfg, self.state, self.trainer = cfg, s.state, s.trainer
         self.checkpoint_every = cfg.checkpoint_every
         self.worker = RolloutWorker(spec=s.task.spec, expert=s.expert, num_envs=cfg.actors * cfg.envs_per_actor,
                                     latent_dim=cfg.latent_dim, actor_index=0, seed=cfg.seed,
@@ -34,10 +34,10 @@ class InlineRunner(RunnerHooks):
 
     def step(self, it: int, stop) -> StepResult:
         t0 = time.perf_counter()
-        self.worker.set_weights(self.learner.actor_weights(), self.learner.version)
+        self.worker.set_weights(self.state.actor_weights(), self.state.version)
         rollouts = self.worker.rollout_split(self.cfg.horizon, self.cfg.actors)
         t_roll = time.perf_counter() - t0
-        metrics = self.learner.update(rollouts)
+        metrics = self.trainer.update(rollouts)
         metrics["time/rollout_s"] = t_roll
         return StepResult(metrics, sum(r.num_steps for r in rollouts))
 

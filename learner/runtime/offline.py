@@ -1,5 +1,5 @@
 """The offline runtime of the behaviour-cloning models (trainer ``bc``): no actors, no rollouts;
-:meth:`learner.algo.learner.Learner.bc_step` on expert data, through the same run loop, run
+:meth:`learner.algo.bc.BCTrainer.step` on expert data, through the same run loop, run
 directory, metrics log, checkpoints, resume and evaluation as every other model."""
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ class OfflineRunner(RunnerHooks):
     unit = "step"
 
     def __init__(self, s: TrainingSession) -> None:
-        self.learner = s.learner
+        self.trainer = s.trainer
         # gradient steps are many and cheap: about 20 checkpoints over a run
         self.checkpoint_every = max(s.cfg.checkpoint_every, s.total_iterations // 20)
 
     def step(self, it: int, stop) -> StepResult:
-        return StepResult(self.learner.bc_step(), 0)
+        return StepResult(self.trainer.step(), 0)
 
 
 def train_offline(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False,

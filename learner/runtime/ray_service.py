@@ -104,7 +104,7 @@ class RayRunner:
     def __init__(self, s: TrainingSession, fleet: Fleet, stream: TrajectoryStream, tel: Telemetry,
                  on_iteration: Callable[[int, dict], None] | None) -> None:
         from actors.ray_actor import derive_seed_words
-        self.cfg, self.learner, self.fleet, self.stream, self.tel = s.cfg, s.learner, fleet, stream, tel
+        self.cfg, self.state, self.trainer, self.fleet, self.stream, self.tel = s.cfg, s.state, s.trainer, fleet, stream, tel
         self.checkpoint_every = s.cfg.checkpoint_every
         self.on_iteration = on_iteration
         self.pending: deque = deque()       # accepted rollouts not yet used (async)
@@ -113,10 +113,10 @@ class RayRunner:
         self._batch_size = 0
 
     def step(self, it: int, stop) -> StepResult | None:
-        cfg, learner, fleet = self.cfg, self.learner, self.fleet
+        cfg, state, fleet = self.cfg, self.state, self.fleet
         t0 = time.perf_counter()
-        version = learner.version
-        weights_ref = fleet.ray.put(learner.actor_weights())
+        version = state.version
+        weights_ref = fleet.ray.put(state.actor_weights())
         if cfg.mode == "sync":
             batch = collect_sync(fleet, self.stream, weights_ref, version, cfg, stop, self.seed_words)
         elif cfg.mode == "pipelined":
@@ -126,7 +126,7 @@ class RayRunner:
         if batch is None:
             return None
         t_wait = time.perf_counter() - t0
-        metrics = learner.update(batch)
+        metrics = self.trainer.update(batch)
         rejected = {k: v for k, v in self.stream.rejects.counts().items() if v}
         metrics.update({"time/rollout_s": t_wait, "policy/lag": float(np.mean([version - r.version for r in batch])),
                         "actors/restarts": fleet.restarts, "actors/replaced": fleet.replacements,

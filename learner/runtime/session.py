@@ -18,7 +18,8 @@ from common.config import TrainConfig
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.algo.averaging import averaged_state
 from learner.algo.fused import should_compile
-from learner.algo.learner import Learner
+from learner.algo.state import LearnerState
+from learner.algo.trainers import make_trainer
 from learner.data.checkpoint import (checkpoint_name, list_checkpoints, load_latest, remove_stray_temp_files,
                                      save_checkpoint)
 from learner.data.task import Task, load_task
@@ -76,7 +77,8 @@ class TrainingSession:
     run_dir: Path
     task: Task
     expert: ExpertArrays
-    learner: Learner
+    state: LearnerState      # what the trainer updates and checkpoints keep
+    trainer: object          # make_trainer(state): AdversarialTrainer or BCTrainer
     log: Callable[[str], None]
     start_iteration: int = 0
     env_steps: int = 0
@@ -99,21 +101,22 @@ class TrainingSession:
         resume_from_checkpoint = resume and have_ckpt
         task = load_task(cfg, run_dir, log=log, must_have_manifold=resume_from_checkpoint)
         expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
-        learner = Learner(cfg, task.spec, expert)
-        s = cls(cfg=cfg, run_dir=run_dir, task=task, expert=expert, learner=learner, log=log)
+        state = LearnerState(cfg, task.spec, expert)
+        s = cls(cfg=cfg, run_dir=run_dir, task=task, expert=expert, state=state, trainer=make_trainer(state),
+                log=log)
         if resume and not resume_from_checkpoint:
             s._trim_metrics_log(0)
             log(f"{run_dir} has no checkpoint yet: starting at iteration 0 with its saved config")
         if resume_from_checkpoint:
-            path, state = load_latest(run_dir, warn=log)
-            if state.get("expert_digest") != task.train.digest():
+            path, saved = load_latest(run_dir, warn=log)
+            if saved.get("expert_digest") != task.train.digest():
                 raise RunDirError(f"{path}: trained on another expert set (digest differs); refusing to resume")
-            learner.load_state_dict(state["learner"])
-            s.start_iteration, s.env_steps = int(state["iteration"]), int(state.get("env_steps", 0))
+            state.load_state_dict(saved["learner"])
+            s.start_iteration, s.env_steps = int(saved["iteration"]), int(saved.get("env_steps", 0))
             s._trim_metrics_log(s.start_iteration)
             log(f"resumed from {path} at iteration {s.start_iteration}")
-        if should_compile(cfg.compile, s.total_iterations - s.start_iteration):
-            learner.use_fused_steps(log=log)
+        if hasattr(s.trainer, "use_fused_steps") and should_compile(cfg.compile, s.total_iterations - s.start_iteration):
+            s.trainer.use_fused_steps(log=log)
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(run_dir / "config.toml", cfg.to_toml())
         info = {
@@ -167,16 +170,16 @@ class TrainingSession:
         cfg = self.cfg
         if not cfg.eval_every or it % cfg.eval_every:
             return
-        nets, weights = self.learner.nets, "current"
-        if self.learner.average is not None:     # evaluate what eval and generate will use
+        nets, weights = self.state.nets, "current"
+        if self.state.average is not None:     # evaluate what eval and generate will use
             nets, weights = copy.deepcopy(nets), "average"
-            nets.load_state_dict(averaged_state(nets.state_dict(), self.learner.average.state_dict()))
+            nets.load_state_dict(averaged_state(nets.state_dict(), self.state.average.state_dict()))
         nets.eval()
         try:
             res = evaluate_run(LoadedRun(self.run_dir, cfg, self.task, nets, None, it, weights),
                                trajectories=cfg.eval_quick, samples=cfg.eval_quick, seed=it, log=lambda m: None)
         finally:
-            self.learner.nets.train()
+            self.state.nets.train()
         if res["r_mse"] is not None:
             metrics["eval/r_mse"] = res["r_mse"]
         metrics["eval/s_mse"] = res["s_mse"]
@@ -191,14 +194,14 @@ class TrainingSession:
         self.log(f"eval at iteration {it}: r_mse {r}  s_mse {res['s_mse']:.3e}  precision {res['precision']:.3f}")
 
     def checkpoint(self, iteration: int) -> Path:
-        bad = [n for n, t in self.learner.nets.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
+        bad = [n for n, t in self.state.nets.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
         if bad:
             keep = self.last_checkpoint or "the run's existing checkpoints"
             raise NonFiniteWeightsError(f"iteration {iteration}: non-finite weights in {', '.join(bad[:4])}"
                                         f"{' ...' if len(bad) > 4 else ''}; not checkpointed ({keep} kept)")
         self._mlog.flush()
         self.last_checkpoint = save_checkpoint(self.run_dir, iteration, {
-            "learner": self.learner.state_dict(), "config": self.cfg.to_dict(), "env_steps": self.env_steps,
+            "learner": self.state.state_dict(), "config": self.cfg.to_dict(), "env_steps": self.env_steps,
             "expert_digest": self.task.train.digest(), "spec_name": self.task.spec.name,
         }, keep=self.cfg.keep_checkpoints)
         return self.last_checkpoint

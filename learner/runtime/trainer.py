@@ -1,4 +1,4 @@
-"""``make_trainer``: the one place that picks how a config is trained (the CLI and ``reproduce``
+"""``make_runner``: the one place that picks how a config is trained (the CLI and ``reproduce``
 come through here; ``mmgail bench e2e`` calls the Ray runtime directly, since that is what it
 measures)."""
 
@@ -14,7 +14,7 @@ from common.models import model_spec
 TrainFn = Callable[..., dict]
 
 
-def make_trainer(cfg: TrainConfig, *, address: str | None = None) -> TrainFn:
+def make_runner(cfg: TrainConfig, *, address: str | None = None) -> TrainFn:
     """The training function for ``cfg``: ``fn(cfg, run_dir, *, resume, log) -> last metrics``.
 
     Behaviour-cloning models train offline (no actors); the adversarial ones on Ray (local mode
@@ -31,4 +31,4 @@ def make_trainer(cfg: TrainConfig, *, address: str | None = None) -> TrainFn:
 def train(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, address: str | None = None,
           log: Callable[[str], None] = print) -> dict:
     """Train ``cfg`` into ``run_dir`` (resuming its last checkpoint with ``resume``)."""
-    return make_trainer(cfg, address=address)(cfg, run_dir, resume=resume, log=log)
+    return make_runner(cfg, address=address)(cfg, run_dir, resume=resume, log=log)

@@ -75,19 +75,19 @@ class PeakRss:
 def _setup(cfg: TrainConfig):
     from common.expert_arrays import build_expert_arrays
     from learner.data.task import load_task
-    from learner.algo.learner import Learner
+    from learner.algo.state import LearnerState
     task = load_task(cfg)
     expert = build_expert_arrays(task.train, window=cfg.window, history=task.spec.history)
-    return task, expert, Learner(cfg, task.spec, expert)
+    return task, expert, LearnerState(cfg, task.spec, expert)
 
 
 def bench_wire(cfg: TrainConfig, seconds: float) -> dict:
     from actors.worker import RolloutWorker
     from common.wire import WireSpec, decode_rollout, encode_rollout
-    task, expert, learner = _setup(cfg)
+    task, expert, state = _setup(cfg)
     w = RolloutWorker(spec=task.spec, expert=expert, num_envs=cfg.envs_per_actor, latent_dim=cfg.latent_dim,
                       actor_index=0, seed=0)
-    w.set_weights(learner.actor_weights(), 0)
+    w.set_weights(state.actor_weights(), 0)
     r = w.rollout(cfg.horizon)
     spec = WireSpec(obs_dim=task.spec.obs_dim, act_dim=task.spec.act_dim, latent_dim=cfg.latent_dim,
                     num_actors=cfg.actors, num_windows=expert.num_windows)
@@ -103,10 +103,10 @@ def bench_wire(cfg: TrainConfig, seconds: float) -> dict:
 
 def bench_rollout(cfg: TrainConfig, seconds: float) -> dict:
     from actors.worker import RolloutWorker
-    task, expert, learner = _setup(cfg)
+    task, expert, state = _setup(cfg)
     w = RolloutWorker(spec=task.spec, expert=expert, num_envs=cfg.envs_per_actor, latent_dim=cfg.latent_dim,
                       actor_index=0, seed=0)
-    w.set_weights(learner.actor_weights(), 0)
+    w.set_weights(state.actor_weights(), 0)
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         steps += w.rollout(cfg.horizon).num_steps
@@ -119,65 +119,56 @@ def bench_learner(cfg: TrainConfig, seconds: float) -> dict:
     import torch
     from actors.worker import RolloutWorker
     from learner.algo.fused import should_compile
+    from learner.algo.trainers import make_trainer
     torch.set_num_threads(cfg.torch_threads)
-    task, expert, learner = _setup(cfg)
+    task, expert, state = _setup(cfg)
+    trainer = make_trainer(state)
     w = RolloutWorker(spec=task.spec, expert=expert, num_envs=cfg.actors * cfg.envs_per_actor,
                       latent_dim=cfg.latent_dim, actor_index=0, seed=0)
-    w.set_weights(learner.actor_weights(), 0)
+    w.set_weights(state.actor_weights(), 0)
     batch = w.rollout_split(cfg.horizon, cfg.actors)
     per_update = cfg.epochs * -(-cfg.batch_size // cfg.minibatch) + cfg.disc_epochs * -(-cfg.batch_size // cfg.disc_minibatch)
 
     def rate() -> float:
         n, t0 = 0, time.perf_counter()
         while time.perf_counter() - t0 < seconds:
-            learner.update(batch)
+            trainer.update(batch)
             n += 1
         return n / (time.perf_counter() - t0)
 
-    learner.update(batch)   # warm-up
+    trainer.update(batch)   # warm-up
     plain = rate()
     out = {"plain_updates_per_s": plain, "gradient_steps_per_update": per_update, "torch_threads": cfg.torch_threads,
-           "breakdown_ms": _update_breakdown(learner, batch)}
+           "breakdown_ms": _update_breakdown(trainer, batch)}
     fused = None
     if should_compile(cfg.compile, cfg.total_iterations):
-        learner.use_fused_steps()
+        trainer.use_fused_steps()
         t0 = time.perf_counter()
-        learner.update(batch)
+        trainer.update(batch)
         out["compile_s"] = time.perf_counter() - t0
         fused = rate()
         out["fused_updates_per_s"] = fused
-        out["fused_breakdown_ms"] = _update_breakdown(learner, batch)
+        out["fused_breakdown_ms"] = _update_breakdown(trainer, batch)
     best = fused if fused is not None else plain
     out.update({"updates_per_s": best, "gradient_steps_per_s": best * per_update,
                 "default": "fused" if fused is not None else "plain"})
     return out
 
 
-def _update_breakdown(learner, batch, n: int = 3) -> dict:
-    """Milliseconds per update in its parts (wrapped timers; the total is measured on its own)."""
-    parts = {"discriminator": "_update_discriminator", "policy_encoder": "_update_policy_encoder"}
-    acc: dict[str, float] = dict.fromkeys(parts, 0.0)
-    saved = {k: getattr(learner, m) for k, m in parts.items()}
+def _update_breakdown(trainer, batch, n: int = 3) -> dict:
+    """Milliseconds per update in its parts (the trainer's phase timer; the total is measured on its own)."""
+    acc: dict[str, float] = {"discriminator": 0.0, "policy_encoder": 0.0}
 
-    def timed(key, fn):
-        def run(*a, **k):
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **k)
-            finally:
-                acc[key] += time.perf_counter() - t0
-        return run
-
-    for key, meth in parts.items():
-        setattr(learner, meth, timed(key, saved[key]))
+    def record(phase: str, seconds: float) -> None:
+        acc[phase] += seconds
+    trainer.timer = record
     try:
         t0 = time.perf_counter()
         for _ in range(n):
-            learner.update(batch)
+            trainer.update(batch)
         total = (time.perf_counter() - t0) / n
     finally:
-        for key, meth in parts.items():
-            setattr(learner, meth, saved[key])
+        trainer.timer = None
     out = {k: 1e3 * v / n for k, v in acc.items()}
     out["rollout_stack_rewards_gae"] = 1e3 * total - sum(out.values())
     out["total"] = 1e3 * total
@@ -190,8 +181,8 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
     from learner.algo import losses
     from learner.algo.losses import gaussian_entropy, gaussian_log_prob
     torch.set_num_threads(cfg.torch_threads)
-    task, expert, learner = _setup(cfg)
-    policy, value = learner.nets.policy, learner.nets.value
+    task, expert, state = _setup(cfg)
+    policy, value = state.nets.policy, state.nets.value
     params = list(policy.parameters()) + list(value.parameters())
     params = list({id(p): p for p in params}.values())
     opt = torch.optim.Adam(params, lr=cfg.lr, fused=True)
@@ -200,7 +191,7 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
     gen = torch.Generator().manual_seed(0)
 
     def iteration() -> int:
-        w.set_weights(learner.actor_weights(), 0)
+        w.set_weights(state.actor_weights(), 0)
         r = w.rollout(cfg.horizon)
         T, B = r.obs.shape[:2]
         N = T * B
