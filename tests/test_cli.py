@@ -248,3 +248,28 @@ def test_a_run_on_a_relative_npz_works_from_any_directory(tmp_path, capsys, monk
     assert main(["eval", str(tmp_path / "runs" / "mine"), "--no-figures"]) == 2
     err = capsys.readouterr().err
     assert str(data / "train.npz") in err and len(err.strip().splitlines()) == 1
+
+
+def test_eval_on_unlabeled_data_reports_clusters(tmp_path, capsys):
+    from learner.data.task import generate_experts
+    es = generate_experts("circle", 8, 3)
+    pos = np.concatenate(es.positions)
+    np.savez(tmp_path / "mine.npz", positions=pos, lengths=np.array([len(p) for p in es.positions]))
+    out = tmp_path / "run"
+    assert main(["train", "--env", str(tmp_path / "mine.npz"), "--out", str(out), "--iterations", "2", *TINY,
+                 "--set", "heldout_fraction=0.5", "--set", "eval_trajectories=12"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["mode_coverage"] is None
+    c = res["clusters"]
+    from learner.data.task import heldout_split
+    _, held = heldout_split(24, load_run(out).cfg, "x")
+    truth = np.bincount(es.modes[held], minlength=3)          # the labels eval never saw
+    assert c["k"] == 3 and sorted(c["heldout_per_cluster"]) == sorted(truth.tolist())
+    groups = {}
+    for mode, cl in zip(es.modes[held], c["heldout_cluster"]):
+        groups.setdefault(int(mode), set()).add(cl)
+    assert all(len(v) == 1 for v in groups.values()) and len({min(v) for v in groups.values()}) == 3
+    assert sum(c["share"]) == pytest.approx(1.0) and len(c["precision_by_cluster"]) == 3
+    assert (out / "fig_clusters.png").is_file()

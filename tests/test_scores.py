@@ -392,3 +392,23 @@ def test_path_distance_against_a_naive_double_loop():
     assert path_distance(line, line + [0.0, 0.25]) == pytest.approx(0.25)
     with pytest.raises(ValueError):
         path_distance(np.full((3, 2), np.nan), line)
+
+
+def test_resample_by_hand():
+    from learner.eval.scores import resample
+    t = np.array([[0.0, 0.0], [1.0, 2.0], [2.0, 4.0]])
+    np.testing.assert_allclose(resample(t, 5), [[0, 0], [0.5, 1], [1, 2], [1.5, 3], [2, 4]])
+
+
+def test_kmeans_and_clusters_find_three_groups():
+    from learner.eval.scores import cluster_trajectories, kmeans
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(c, 0.05, (20, 2)) for c in ((0, 0), (3, 0), (0, 3))])
+    labels, inertia = kmeans(x, 3, np.random.default_rng(1))
+    assert sorted(np.bincount(labels).tolist()) == [20, 20, 20] and inertia < 60 * 2 * 0.05 ** 2 * 2
+    t = np.linspace(0, 1, 40)[:, None]
+    shapes = [np.hstack([t, 0 * t]), np.hstack([t, t]), np.hstack([t, -t])]
+    trajs = [s + rng.normal(0, 0.01, s.shape) for s in shapes for _ in range(8)]
+    c = cluster_trajectories(trajs)
+    assert c["k"] == 3 and c["silhouette"] > 0.8
+    assert [len(set(c["labels"][i * 8:(i + 1) * 8])) for i in range(3)] == [1, 1, 1]

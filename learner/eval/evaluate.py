@@ -293,6 +293,7 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
         names = None
         result["mode_coverage"] = None
         result["silhouette"] = None
+        result["clusters"] = unlabeled_clusters(gts, nearest, nearest_mse, cfg.eval_precision_mse, seed)
 
     if task.motion is not None and means is not None and held.modes is not None and len(np.unique(held.modes)) == 2:
         result["interpolation"] = motion_interpolation(run, means, wmodes, starts, held.modes, rng,
@@ -301,6 +302,13 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     if figures_dir is not None:
         paths = _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, figures_dir, rng)
         result["figures"] = [_rel(f, run.run_dir) for f in paths]
+    clusters = result.get("clusters")
+    if figures_dir is not None and clusters is not None and clusters["k"] > 1 and held.positions[0].shape[1] >= 2:
+        p = Path(figures_dir) / "fig_clusters.png"
+        c = scores.cluster_trajectories(gts, seed=seed)["labels"]
+        figures.plot_paths(p, list(held.positions), c, [f"cluster {i}" for i in range(clusters["k"])], None,
+                           f"{Path(cfg.env).stem}: held-out trajectories by cluster ({clusters['k']} found)")
+        result.setdefault("figures", []).append(_rel(p, run.run_dir))
     if means is not None and names is not None and len(np.unique(wmodes)) >= 2:
         # its own random stream, after everything else: the numbers above do not move
         result.update(interpolation_report(run, means, wmodes, names, starts, held.modes, low, high,
@@ -308,6 +316,22 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     if "interpolation" in result and "figures" in result["interpolation"]:
         result["interpolation"]["figures"] = [_rel(f, run.run_dir) for f in result["interpolation"]["figures"]]
     return result
+
+
+def unlabeled_clusters(gts, nearest: np.ndarray, nearest_mse: np.ndarray, threshold: float, seed: int) -> dict:
+    """For data without mode labels: group the held-out trajectories (:func:`scores.cluster_trajectories`:
+    k-means on their normalized positions at 32 evenly spaced times, k = 2..8 by silhouette), give
+    each prior sample the group of its nearest held-out trajectory, and report the share and the
+    precision per group. The groups are this evaluation's guess at the modes, not labels."""
+    c = scores.cluster_trajectories(gts, seed=seed)
+    labels, k = c["labels"], c["k"]
+    sample_clusters = labels[nearest]
+    share = scores.mode_coverage(sample_clusters, k)
+    prec = scores.precision_by_mode(sample_clusters, nearest_mse, threshold, k)
+    return {"rule": "k-means of held-out trajectories (normalized positions at 32 times), k by silhouette",
+            "k": k, "silhouette": c["silhouette"], "heldout_per_cluster": np.bincount(labels, minlength=k).tolist(),
+            "heldout_cluster": labels.tolist(),
+            "share": share, "min_share": min(share), "precision_by_cluster": prec}
 
 
 def interpolation_report(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, names: list[str],

@@ -539,3 +539,70 @@ def silhouette(points, labels) -> float:
         sc[own_size <= 1] = 0.0
         scores[s : s + step] = sc
     return float(np.mean(scores))
+
+
+# ---------------------------------------------------------------------------
+# clusters of unlabeled trajectories (a user's data without mode labels)
+# ---------------------------------------------------------------------------
+
+def resample(traj, points: int) -> np.ndarray:
+    """A (T, d) trajectory at ``points`` evenly spaced times (linear interpolation), (points, d)."""
+    t = _as_traj(traj, "traj")
+    if points < 2:
+        raise ValueError(f"points must be >= 2, got {points}")
+    src = np.linspace(0.0, 1.0, len(t)) if len(t) > 1 else np.zeros(1)
+    dst = np.linspace(0.0, 1.0, points)
+    return np.stack([np.interp(dst, src, t[:, j]) for j in range(t.shape[1])], axis=1)
+
+
+def kmeans(x, k: int, rng: np.random.Generator, *, restarts: int = 4, iters: int = 100) -> tuple[np.ndarray, float]:
+    """Labels (n,) and inertia of the best of ``restarts`` k-means runs (k-means++ starts, Lloyd steps)."""
+    x = np.asarray(x, dtype=np.float64)
+    n = len(x)
+    if not 1 <= k <= n:
+        raise ValueError(f"k must be between 1 and the number of points ({n}), got {k}")
+    best_labels, best = None, np.inf
+    for _ in range(restarts):
+        centres = [x[rng.integers(n)]]
+        for _ in range(1, k):
+            d2 = np.min(((x[:, None] - np.array(centres)[None]) ** 2).sum(-1), axis=1)
+            p = d2 / d2.sum() if d2.sum() > 0 else np.full(n, 1.0 / n)
+            centres.append(x[rng.choice(n, p=p)])
+        c = np.array(centres)
+        labels = np.zeros(n, dtype=np.int64)
+        for it in range(iters):
+            d2 = ((x[:, None] - c[None]) ** 2).sum(-1)
+            new = d2.argmin(1)
+            if it and np.array_equal(new, labels):
+                break
+            labels = new
+            for j in range(k):
+                if np.any(labels == j):
+                    c[j] = x[labels == j].mean(0)
+        inertia = float(((x - c[labels]) ** 2).sum())
+        if inertia < best:
+            best_labels, best = labels.copy(), inertia
+    return best_labels, best
+
+
+def cluster_trajectories(trajs: Sequence[np.ndarray], *, k_max: int = 8, points: int = 32,
+                         seed: int = 0) -> dict:
+    """Group unlabeled trajectories: each resampled to ``points`` times and flattened, k-means for
+    k = 2 .. k_max, the k with the largest silhouette kept. Returns labels, k and silhouette (k = 1
+    and silhouette None when there are fewer than 3 trajectories)."""
+    feats = np.stack([resample(t, points).reshape(-1) for t in trajs])
+    n = len(feats)
+    if n < 3:
+        return {"labels": np.zeros(n, dtype=np.int64), "k": 1, "silhouette": None}
+    rng = np.random.default_rng([seed, 31])
+    best = None
+    for k in range(2, min(k_max, n - 1) + 1):
+        labels, _ = kmeans(feats, k, rng)
+        if len(np.unique(labels)) < 2:
+            continue
+        s = silhouette(feats, labels)
+        if best is None or s > best[2]:
+            best = (labels, k, s)
+    if best is None:
+        return {"labels": np.zeros(n, dtype=np.int64), "k": 1, "silhouette": None}
+    return {"labels": best[0], "k": best[1], "silhouette": float(best[2])}
