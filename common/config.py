@@ -182,6 +182,11 @@ class TrainConfig:
                          "(0 = off, the paper's model; see the README's quality results).", lo=0, area="algorithm")
     mmd_codes: str = _f("means", "What the MMD term compares with N(0, I): the encoder 'means' of the windows, or "
                         "codes 'sampled' from q(z | window).", choices=("means", "sampled"), area="algorithm")
+    disc_codes: str = _f("means", "The code the discriminator sees with an expert step: the 'means' of q(z | "
+                         "window) for a window of its trajectory, or a code 'sampled' from it, as the policy's "
+                         "episodes get theirs (so that the code's noise cannot tell the two apart; it matters "
+                         "where q is wide, as in the unused dimensions of a large latent).",
+                         choices=("means", "sampled"), area="algorithm")
     mmd_windows: int = _f(128, "Expert windows (and as many prior samples) per joint step for the MMD term.",
                           lo=2, hi=100000, area="algorithm")
     corrective_coef: float = _f(0.2, "Weight of the corrective term: the policy's NLL, at expert states moved off "

@@ -462,3 +462,18 @@ def test_every_registered_task_has_a_module_with_a_loader():
         task_entry(".npz")
     with pytest.raises(ValueError, match="not a task"):
         task_entry("npz")
+
+
+def test_sampled_expert_codes_for_the_discriminator():
+    """disc_codes = "sampled": an expert step's code is drawn from q(z | window) like the policy's;
+    "means" (the default) gives the mean and draws nothing."""
+    from types import SimpleNamespace
+    from learner.algo.adversarial import EncoderLatent
+    mu, logvar = torch.full((4000, 2), 0.5), torch.log(torch.full((4000, 2), 0.09))    # sigma 0.3
+    nets = SimpleNamespace(encoder=lambda w: (mu, logvar))
+    gen = torch.Generator().manual_seed(0)
+    before = gen.get_state()
+    assert torch.equal(EncoderLatent().expert_disc_code(nets, lambda: None, 4000, 2, gen), mu)
+    assert torch.equal(gen.get_state(), before)
+    z = EncoderLatent(sampled_expert_codes=True).expert_disc_code(nets, lambda: None, 4000, 2, gen)
+    assert abs(float(z.mean()) - 0.5) < 0.02 and abs(float(z.std()) - 0.3) < 0.02

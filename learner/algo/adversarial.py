@@ -27,6 +27,9 @@ class EncoderLatent:
 
     encodes_windows = True
 
+    def __init__(self, sampled_expert_codes: bool = False) -> None:
+        self.sampled_expert_codes = sampled_expert_codes
+
     def code(self, enc: tuple[torch.Tensor, torch.Tensor] | None, eps: torch.Tensor,
              prior: torch.Tensor | None = None) -> torch.Tensor:
         """``prior`` (rows,) bool marks rows of prior-coded episodes (``prior_episodes``): z = eps."""
@@ -36,8 +39,14 @@ class EncoderLatent:
     def disc_code(self, z: torch.Tensor) -> torch.Tensor:
         return z
 
-    def expert_disc_code(self, nets: Nets, windows: Callable[[], torch.Tensor], n: int, dim: int) -> torch.Tensor:
-        return nets.encoder(windows())[0]
+    def expert_disc_code(self, nets: Nets, windows: Callable[[], torch.Tensor], n: int, dim: int,
+                         gen: torch.Generator | None = None) -> torch.Tensor:
+        """The mean code of each expert step's window, or (``disc_codes = "sampled"``) a code
+        drawn from q(z | window) as the policy's episodes get theirs."""
+        mu, logvar = nets.encoder(windows())
+        if not self.sampled_expert_codes:
+            return mu
+        return reparameterize(mu, logvar, torch.randn(mu.shape, generator=gen))
 
 
 class PriorLatent:
@@ -51,16 +60,18 @@ class PriorLatent:
     def disc_code(self, z: torch.Tensor) -> torch.Tensor:
         return torch.zeros_like(z)
 
-    def expert_disc_code(self, nets: Nets, windows, n: int, dim: int) -> torch.Tensor:
+    def expert_disc_code(self, nets: Nets, windows, n: int, dim: int, gen=None) -> torch.Tensor:
         return torch.zeros(n, dim)
 
 
 LATENTS = {"encoder": EncoderLatent, "prior": PriorLatent}
 
 
-def make_latent(spec: ModelSpec):
+def make_latent(spec: ModelSpec, cfg: TrainConfig | None = None):
     if spec.latent not in LATENTS:
         raise ValueError(f"model {spec.name!r}: latent {spec.latent!r} has no adversarial trainer")
+    if spec.latent == "encoder":
+        return EncoderLatent(sampled_expert_codes=cfg is not None and cfg.disc_codes == "sampled")
     return LATENTS[spec.latent]()
 
 

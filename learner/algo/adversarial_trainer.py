@@ -44,7 +44,7 @@ class JointStep:
 
     def __init__(self, state: LearnerState) -> None:
         self.state = state
-        self.latent = make_latent(state.model)
+        self.latent = make_latent(state.model, state.cfg)
         self.terms = make_terms(state.model.joint_terms, state.cfg, state.spec, state.expert)
 
     def draw(self, steps: int, *, rollout_terms: bool = True) -> list[dict[str, dict]]:
@@ -229,7 +229,8 @@ class AdversarialTrainer:
         total = sum(len(mb) for mb in mbs)
         es, ea, ewin = self.state.sampler.expert_steps(total)
         with torch.no_grad():
-            ez = self.joint.latent.expert_disc_code(nets, lambda: self.state.windows(ewin), total, cfg.latent_dim)
+            ez = self.joint.latent.expert_disc_code(nets, lambda: self.state.windows(ewin), total, cfg.latent_dim,
+                                                    self.state.gen)
         noise = torch.randn((2, total, cfg.vail_dim), generator=self.state.gen)
         es, ea = torch.from_numpy(es), torch.from_numpy(ea)
         stats, start = [], 0
