@@ -260,6 +260,9 @@ class TrainConfig:
     checkpoint_every: int = _f(100, "Write a checkpoint every this many iterations.", lo=1, area="runtime")
     keep_checkpoints: int = _f(3, "Checkpoints kept in the run directory.", lo=1, area="runtime")
     log_every: int = _f(10, "Print a progress line every this many iterations.", lo=1, area="runtime")
+    tensorboard: bool = _f(True, "Also write every metric as TensorBoard events into RUN_DIR/tensorboard/ (where the "
+                           "tensorboard package is installed; `tensorboard --logdir runs/` shows them).",
+                           area="runtime")
     # --- evaluation ---------------------------------------------------------------------
     eval_every: int = _f(0, "Quick evaluation (R-MSE/S-MSE on eval_quick held-out trajectories x eval_quick samples) "
                          "every this many iterations during training, logged and exported; 0 = off.",

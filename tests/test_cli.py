@@ -273,3 +273,27 @@ def test_eval_on_unlabeled_data_reports_clusters(tmp_path, capsys):
     assert all(len(v) == 1 for v in groups.values()) and len({min(v) for v in groups.values()}) == 3
     assert sum(c["share"]) == pytest.approx(1.0) and len(c["precision_by_cluster"]) == 3
     assert (out / "fig_clusters.png").is_file()
+
+
+def test_every_metric_is_also_a_tensorboard_event(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    rc, out = _train(tmp_path, "--env", "traffic")
+    assert rc == 0
+    logged = [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines()]
+    acc = EventAccumulator(str(out / "tensorboard"))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"loss/ppo", "disc/acc_expert", "reward/mean", "throughput/steps_per_s"} <= tags
+    ev = acc.Scalars("loss/ppo")
+    assert [e.step for e in ev] == [1, 2, 3]
+    np.testing.assert_allclose([e.value for e in ev], [m["loss/ppo"] for m in logged], rtol=1e-6)
+    # a resumed run continues the curve without duplicating the steps it redoes
+    assert main(["train", "--resume", str(out), "--iterations", "4"]) == 0
+    acc = EventAccumulator(str(out / "tensorboard"))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("loss/ppo")] == [1, 2, 3, 4]
+
+
+def test_tensorboard_off(tmp_path):
+    rc, out = _train(tmp_path, "--env", "traffic", "--set", "tensorboard=false")
+    assert rc == 0 and not (out / "tensorboard").exists()

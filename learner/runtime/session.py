@@ -24,6 +24,7 @@ from learner.data.checkpoint import (checkpoint_name, list_checkpoints, load_lat
                                      save_checkpoint)
 from learner.data.task import Task, load_task
 from learner.eval.evaluate import LoadedRun, evaluate_run
+from learner.runtime.events import EventLog
 
 
 class RunDirError(RuntimeError):
@@ -84,6 +85,7 @@ class TrainingSession:
     env_steps: int = 0
     last_checkpoint: Path | None = None
     _mlog: object = field(default=None, repr=False)
+    _events: object = field(default=None, repr=False)
     _t_start: float = field(default_factory=time.perf_counter, repr=False)
 
     @classmethod
@@ -127,6 +129,7 @@ class TrainingSession:
         }
         atomic_write_text(run_dir / "expert.json", json.dumps(info, indent=2) + "\n")
         s._mlog = open(run_dir / "metrics.jsonl", "a")
+        s._events = EventLog(run_dir, start_iteration=s.start_iteration, enabled=cfg.tensorboard, log=log)
         log(f"run directory: {run_dir.resolve()}  (metrics: metrics.jsonl, checkpoints: checkpoints/)")
         log(f"task {cfg.env}: {task.train.num_trajectories} expert trajectories, {expert.num_windows} windows; "
             f"{cfg.actors} actors x {cfg.envs_per_actor} envs x {cfg.horizon} steps; runtime {runtime}")
@@ -158,10 +161,12 @@ class TrainingSession:
                         "throughput/steps_per_s": steps / dt if dt > 0 else 0.0,
                         "time/wall_s": time.perf_counter() - self._t_start})
         self._mlog.write(json.dumps(metrics) + "\n")
+        self._events.write(it, metrics)
         cfg = self.cfg
         total = self.total_iterations
         if it % cfg.log_every == 0 or it == total or it == self.start_iteration + 1:
             self._mlog.flush()
+            self._events.flush()
             self.log(progress_line(it, total, metrics, metrics["throughput/steps_per_s"]))
         return metrics
 
@@ -221,4 +226,6 @@ class TrainingSession:
         if self._mlog is not None:
             self._mlog.close()
             self._mlog = None
+        if self._events is not None:
+            self._events.close()
 
