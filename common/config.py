@@ -31,6 +31,33 @@ else:  # pragma: no cover - exercised on 3.10 only
     import tomli as tomllib
 
 
+UNTIL_METRICS = {"precision": (">=", 0.0, 1.0), "min_mode_share": (">=", 0.0, 1.0), "silhouette": (">=", -1.0, 1.0),
+                 "s_mse": ("<=", 0.0, math.inf), "r_mse": ("<=", 0.0, math.inf)}
+"""The bars ``until`` may set: the direction each is met in, and the range a bar may lie in
+(an MSE bar must be above 0)."""
+
+
+def parse_until(text: str) -> tuple[tuple[str, str, float], ...]:
+    """``"precision=0.9,s_mse=1e-4"`` -> ``(("precision", ">=", 0.9), ("s_mse", "<=", 1e-4))``;
+    ConfigError naming the part that is wrong."""
+    bars = []
+    for part in (p.strip() for p in text.split(",")):
+        name, eq, value = part.partition("=")
+        name = name.strip()
+        if not eq or name not in UNTIL_METRICS:
+            raise ConfigError(f"until: {part!r} is not METRIC=VALUE with METRIC one of {', '.join(UNTIL_METRICS)}")
+        op, lo, hi = UNTIL_METRICS[name]
+        try:
+            v = float(value)
+        except ValueError:
+            raise ConfigError(f"until: {part!r}: {value.strip()!r} is not a number") from None
+        if not math.isfinite(v) or v < lo or v > hi or (op == "<=" and v <= 0):
+            raise ConfigError(f"until: {name}={value.strip()} can never be met: it must lie in "
+                              f"{'(0, inf)' if op == '<=' else f'[{lo:g}, {hi:g}]'}")
+        bars.append((name, op, v))
+    return tuple(bars)
+
+
 class ConfigError(ValueError):
     """A configuration key or value a user gave is not acceptable."""
 
@@ -267,6 +294,10 @@ class TrainConfig:
     eval_every: int = _f(0, "Quick evaluation (R-MSE/S-MSE on eval_quick held-out trajectories x eval_quick samples) "
                          "every this many iterations during training, logged and exported; 0 = off.",
                          lo=0, area="evaluation")
+    until: str = _f("", "Stop early once the quick evaluation (eval_every) meets every bar twice in a row: "
+                    "comma-separated METRIC=VALUE, METRIC one of precision, min_mode_share, silhouette (at least "
+                    "VALUE) or s_mse, r_mse (at most VALUE, unscaled); e.g. 'precision=0.9,s_mse=1e-4'. "
+                    "'' = run all iterations.", area="evaluation")
     eval_quick: int = _f(32, "Held-out trajectories and samples of the quick evaluation during training.",
                          lo=1, hi=10000, area="evaluation")
     eval_trajectories: int = _f(256, "Held-out expert trajectories used by R-MSE/S-MSE.", lo=1, hi=100000, area="evaluation")
@@ -293,6 +324,11 @@ class TrainConfig:
                               f"{MAX_BATCH_STEPS:,} (memory); lower horizon, actors or envs_per_actor")
         if self.log_std_init < self.log_std_min:
             raise ConfigError(f"log_std_init={self.log_std_init} is below log_std_min={self.log_std_min}")
+        if self.until:
+            parse_until(self.until)
+            if not self.eval_every:
+                raise ConfigError(f"until={self.until!r} needs the quick evaluation: set eval_every > 0 "
+                                  "(e.g. --set eval_every=100)")
 
     @property
     def total_iterations(self) -> int:

@@ -297,3 +297,17 @@ def test_every_metric_is_also_a_tensorboard_event(tmp_path):
 def test_tensorboard_off(tmp_path):
     rc, out = _train(tmp_path, "--env", "traffic", "--set", "tensorboard=false")
     assert rc == 0 and not (out / "tensorboard").exists()
+
+
+def test_until_stops_once_the_bars_hold_twice(tmp_path, capsys):
+    rc, out = _train(tmp_path, "--env", "circle", "--until", "precision=0,s_mse=1", "--set", "eval_every=1",
+                     "--set", "eval_quick=4", "--iterations", "6")
+    assert rc == 0
+    its = [json.loads(x)["iteration"] for x in (out / "metrics.jsonl").read_text().splitlines()]
+    assert its == [1, 2]                       # met at 1 and at 2: stopped, checkpointed
+    assert (out / "checkpoints" / "ckpt_00000002.pt").is_file()
+    assert "met at two evaluations in a row" in capsys.readouterr().out
+    # a bar that is not met: every iteration runs
+    rc, out2 = _train(tmp_path, "--env", "circle", "--until", "s_mse=1e-12", "--set", "eval_every=1",
+                      "--set", "eval_quick=4", name="run2")
+    assert rc == 0 and len((out2 / "metrics.jsonl").read_text().splitlines()) == 3

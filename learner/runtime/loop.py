@@ -83,6 +83,8 @@ def run_loop(s: TrainingSession, runner: Runner) -> tuple[dict, int]:
                     s.checkpoint(it)
                     runner.checkpointed(it)
                 runner.recorded(it, metrics)
+                if s.quality_reached(it, metrics):
+                    break
                 if stop.set:
                     s.log(f"stop requested: checkpointing at {runner.unit} {it}")
                     break

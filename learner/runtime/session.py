@@ -14,7 +14,7 @@ from typing import Callable
 import torch
 
 from common.atomic import atomic_write_text
-from common.config import TrainConfig
+from common.config import TrainConfig, parse_until
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.algo.averaging import averaged_state
 from learner.algo.fused import should_compile
@@ -86,6 +86,7 @@ class TrainingSession:
     last_checkpoint: Path | None = None
     _mlog: object = field(default=None, repr=False)
     _events: object = field(default=None, repr=False)
+    _bars_met: int = field(default=0, repr=False)
     _t_start: float = field(default_factory=time.perf_counter, repr=False)
 
     @classmethod
@@ -169,6 +170,26 @@ class TrainingSession:
             self._events.flush()
             self.log(progress_line(it, total, metrics, metrics["throughput/steps_per_s"]))
         return metrics
+
+    def quality_reached(self, it: int, metrics: dict) -> bool:
+        """With ``until``: whether this iteration's quick evaluation met every bar, and the one
+        before it too (an iteration without an evaluation changes nothing)."""
+        if not self.cfg.until or "eval/s_mse" not in metrics:
+            return False
+        missing = [name for name, _, _ in parse_until(self.cfg.until) if f"eval/{name}" not in metrics]
+        if missing:
+            if self._bars_met >= 0:
+                self.log(f"warning: until: the quick evaluation gives no {', '.join(missing)} on this task; "
+                         "the run goes to its last iteration")
+            self._bars_met = -1
+            return False
+        met = all(metrics[f"eval/{n}"] >= v if op == ">=" else metrics[f"eval/{n}"] <= v
+                  for n, op, v in parse_until(self.cfg.until))
+        self._bars_met = self._bars_met + 1 if met else 0
+        if self._bars_met >= 2:
+            self.log(f"until {self.cfg.until}: met at two evaluations in a row (the last at iteration {it}); stopping")
+            return True
+        return False
 
     def maybe_evaluate(self, it: int, metrics: dict) -> None:
         """The quick in-training evaluation (``eval_every``); adds ``eval/*`` to ``metrics``."""

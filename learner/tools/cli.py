@@ -74,10 +74,11 @@ def cmd_train(args) -> int:
         cfg_file = run_dir / "config.toml"
         if not cfg_file.is_file():
             raise UserError(f"--resume {run_dir}: no config.toml there; is it a run directory?")
-        cfg = TrainConfig.load(cfg_file, args.set, iterations=args.iterations, runtime=args.runtime,
+        cfg = TrainConfig.load(cfg_file, args.set, iterations=args.iterations, runtime=args.runtime, until=args.until,
                                actors=args.actors, metrics_port=args.metrics_port, mode=args.mode)
     else:
         cfg = TrainConfig.load(args.config, args.set, env=args.env, demos=args.demos, iterations=args.iterations,
+                               until=args.until,
                                seed=args.seed, runtime=args.runtime, actors=args.actors,
                                metrics_port=args.metrics_port, mode=args.mode,
                                motion_manifold=False if args.no_manifold else None, model=args.model
@@ -256,6 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="motion: imitate directly on the 63-dim poses (ablation; same as --set motion_manifold=false)")
     t.add_argument("--out", metavar="RUN_DIR", help="run directory (default: runs/<env>-seed<seed>)")
     t.add_argument("--iterations", type=int, help="PPO iterations (default 3000)")
+    t.add_argument("--until", metavar="BARS", help="stop early once the quick evaluation meets these bars twice in "
+                   "a row, e.g. precision=0.9,s_mse=1e-4 (needs --set eval_every=N; see the key 'until')")
     t.add_argument("--seed", type=int, help="seed (default 0)")
     t.add_argument("--runtime", choices=("inline", "ray"), help="inline (one process) or ray")
     t.add_argument("--actors", type=int, help="rollout actors (default 8)")
