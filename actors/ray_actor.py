@@ -24,14 +24,16 @@ class RolloutActor:
 
     def __init__(self, *, actor_index: int, endpoint: str, spec=None, expert=None, num_envs: int, latent_dim: int,
                  seed: int, prior_episodes: float = 0.0, curve: dict | None = None, nice: int = 0,
-                 window_weighting: str = "windows", bootstrap_terminations: bool = False) -> None:
+                 window_weighting: str = "windows", bootstrap_terminations: bool = False,
+                 between_episodes: float = 0.0) -> None:
         import zmq
         if nice:
             os.nice(nice)
         self.actor_index = actor_index
         self._worker_args = dict(num_envs=num_envs, latent_dim=latent_dim, actor_index=actor_index, seed=seed,
                                  prior_episodes=prior_episodes, window_weighting=window_weighting,
-                                 bootstrap_terminations=bootstrap_terminations)
+                                 bootstrap_terminations=bootstrap_terminations,
+                                 between_episodes=between_episodes)
         self.worker = None if spec is None else RolloutWorker(spec=spec, expert=expert, **self._worker_args)
         self._ctx = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.PUSH)

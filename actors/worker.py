@@ -26,12 +26,16 @@ from common.expert_arrays import ExpertArrays
 class RolloutWorker:
     def __init__(self, *, spec: KinematicSpec, expert: ExpertArrays, num_envs: int, latent_dim: int,
                  actor_index: int, seed: int, prior_episodes: float = 0.0,
-                 window_weighting: str = "windows", bootstrap_terminations: bool = False) -> None:
+                 window_weighting: str = "windows", bootstrap_terminations: bool = False,
+                 between_episodes: float = 0.0) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs} must be >= 1")
         if not 0.0 <= prior_episodes <= 1.0:
             raise ValueError(f"prior_episodes={prior_episodes} must lie in [0, 1]")
         self.prior_episodes = float(prior_episodes)
+        if not 0.0 <= between_episodes <= 1.0 - self.prior_episodes:
+            raise ValueError(f"between_episodes={between_episodes} must lie in [0, 1 - prior_episodes]")
+        self.between_episodes = float(between_episodes)
         if window_weighting not in ("windows", "trajectories"):
             raise ValueError(f"window_weighting={window_weighting!r}: expected 'windows' or 'trajectories'")
         self.by_trajectory = window_weighting == "trajectories"
@@ -59,19 +63,31 @@ class RolloutWorker:
         self.rng = np.random.default_rng(seed_words)
         self.env.rng = self.rng
 
+    def _windows(self, k: int) -> np.ndarray:
+        if self.by_trajectory:      # a demonstration uniformly, then a window of it
+            x = self.expert
+            traj = self.rng.integers(0, x.num_trajectories, size=k)
+            return x.window_offsets[traj] + (self.rng.random(k) * np.diff(x.window_offsets)[traj]).astype(np.int64)
+        return self.rng.integers(0, self.expert.num_windows, size=k)
+
     def _new_latents(self, mask: np.ndarray) -> None:
         k = int(mask.sum())
         if k == 0:
             return
-        if self.by_trajectory:      # a demonstration uniformly, then a window of it
-            x = self.expert
-            traj = self.rng.integers(0, x.num_trajectories, size=k)
-            win = x.window_offsets[traj] + (self.rng.random(k) * np.diff(x.window_offsets)[traj]).astype(np.int64)
-        else:
-            win = self.rng.integers(0, self.expert.num_windows, size=k)
+        win = self._windows(k)
         eps = self.rng.standard_normal((k, self.latent_dim)).astype(np.float32)
         if self.prior_episodes > 0:     # no draw otherwise: the paper's model keeps its random stream
             win = np.where(self.rng.random(k) < self.prior_episodes, PRIOR_WINDOW, win)
+        if self.between_episodes > 0:   # a code between two demonstrations', carried as a prior code
+            u = self.rng.random(k)
+            between = (win != PRIOR_WINDOW) & (u < self.between_episodes / max(1e-12, 1.0 - self.prior_episodes))
+            if between.any():
+                a, b = self._windows(int(between.sum())), self._windows(int(between.sum()))
+                mu_a = self.model.encode(self.expert.window_features(a))[0]
+                mu_b = self.model.encode(self.expert.window_features(b))[0]
+                alpha = self.rng.random((len(a), 1))
+                eps[between] = ((1.0 - alpha) * mu_a + alpha * mu_b).astype(np.float32)
+                win = np.where(between, PRIOR_WINDOW, win)
         self._win[mask], self._eps[mask] = win, eps
         self._z[mask] = self._codes(win, eps)
 

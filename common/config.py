@@ -193,6 +193,11 @@ class TrainConfig:
                                "of the encoder of an expert window, so the policy also learns (judged by the "
                                "discriminator) where prior samples land; 0 = the paper's model.",
                                lo=0, hi=1, area="algorithm")
+    between_episodes: float = _f(0.0, "Share of rollout episodes whose code lies between two demonstrations': "
+                                 "(1 - a) z_i + a z_j, z_i and z_j the mean codes of windows of two random "
+                                 "demonstrations, a ~ U(0, 1); the discriminator judges them as it judges "
+                                 "prior-coded episodes (an idea for the behaviour between modes; 0 = off).",
+                                 lo=0, hi=1, area="algorithm")
     bootstrap_terminations: bool = _f(False, "Bootstrap through an environment's terminations as through its time "
                                       "limits: the learner adds gamma * V(final observation) instead of ending the "
                                       "return. The GAIL reward is positive at every step, so an ending costs the rest "
@@ -324,6 +329,9 @@ class TrainConfig:
                               f"{MAX_BATCH_STEPS:,} (memory); lower horizon, actors or envs_per_actor")
         if self.log_std_init < self.log_std_min:
             raise ConfigError(f"log_std_init={self.log_std_init} is below log_std_min={self.log_std_min}")
+        if self.prior_episodes + self.between_episodes > 1:
+            raise ConfigError(f"prior_episodes={self.prior_episodes} + between_episodes={self.between_episodes} "
+                              "is more than every episode")
         if self.until:
             parse_until(self.until)
             if not self.eval_every:

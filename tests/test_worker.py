@@ -135,3 +135,31 @@ def test_trajectory_weighting_draws_each_demonstration_alike():
         w._new_latents(np.ones(4000, dtype=bool))
         shares[weighting] = float(np.mean(x.window_trajectory(w._win) == 1))
     assert abs(shares["windows"] - 5 / 82) < 0.02 and abs(shares["trajectories"] - 0.5) < 0.03
+
+
+def test_between_episodes_code_episodes_between_two_demonstrations():
+    """between_episodes=p: that share of the episodes is carried as prior-coded (z = eps), with eps
+    a point between the mean codes of two expert windows; p = 0 changes nothing."""
+    from common.trajectory import PRIOR_WINDOW
+    learner, w0, arrays = _setup(num_envs=8)
+    ref = w0.rollout(120)
+    same = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
+                         between_episodes=0.0)
+    same.set_weights(learner.actor_weights(), 3)
+    r0 = same.rollout(120)
+    assert np.array_equal(r0.actions, ref.actions) and np.array_equal(r0.eps, ref.eps)
+
+    w = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
+                      between_episodes=1.0)
+    w.set_weights(learner.actor_weights(), 3)
+    r = w.rollout(200)
+    assert np.all(r.window_idx == PRIOR_WINDOW)
+    with torch.no_grad():
+        mu = learner.nets.encoder(torch.from_numpy(arrays.window_features(np.arange(arrays.num_windows))))[0].numpy()
+    lo, hi = mu.min(0) - 1e-5, mu.max(0) + 1e-5       # a convex combination of two means lies in their box
+    e = r.eps.reshape(-1, 2)
+    assert np.all((e >= lo) & (e <= hi)), (e.min(0), e.max(0), lo, hi)
+    assert len(np.unique(e[:, 0])) > 4                 # several episodes, each its own blend
+    with pytest.raises(ValueError, match="between_episodes"):
+        RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=1, latent_dim=2, actor_index=0, seed=0,
+                      prior_episodes=0.5, between_episodes=0.6)

@@ -42,7 +42,7 @@ class Fleet:
             actor_index=i, endpoint=self.endpoint,
             num_envs=self.cfg.envs_per_actor, latent_dim=self.cfg.latent_dim, seed=self.cfg.seed,
             prior_episodes=self.cfg.prior_episodes, window_weighting=self.cfg.window_weighting,
-            bootstrap_terminations=self.cfg.bootstrap_terminations,
+            bootstrap_terminations=self.cfg.bootstrap_terminations, between_episodes=self.cfg.between_episodes,
             curve=self.curve(i) if self.curve else None, nice=self.cfg.actor_nice)
 
     def submit(self, i: int, weights_ref, version: int, seed_words) -> None:

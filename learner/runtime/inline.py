@@ -30,7 +30,8 @@ class InlineRunner(RunnerHooks):
         self.worker = RolloutWorker(spec=s.task.spec, expert=s.expert, num_envs=cfg.actors * cfg.envs_per_actor,
                                     latent_dim=cfg.latent_dim, actor_index=0, seed=cfg.seed,
                                     prior_episodes=cfg.prior_episodes, window_weighting=cfg.window_weighting,
-                                    bootstrap_terminations=cfg.bootstrap_terminations)
+                                    bootstrap_terminations=cfg.bootstrap_terminations,
+                                    between_episodes=cfg.between_episodes)
 
     def step(self, it: int, stop) -> StepResult:
         t0 = time.perf_counter()
