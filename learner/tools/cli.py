@@ -191,6 +191,8 @@ def cmd_reproduce(args) -> int:
 def cmd_demos(args) -> int:
     from common.demos import save_demos
     from learner.data.task import generate_experts, task_module
+    if args.suite is not None:
+        return _suite_demos(args)
     mod = task_module(args.env)
     per_mode = TrainConfig.load(env=args.env).demos_per_mode if args.per_mode is None else args.per_mode
     if per_mode < 1:
@@ -206,6 +208,26 @@ def cmd_demos(args) -> int:
     save_demos(es, args.out)
     print(json.dumps({"out": str(args.out), "env": args.env, "trajectories": es.num_trajectories,
                       "per_mode": args.per_mode, "seed": args.seed, "digest": es.digest()}, indent=2))
+    return 0
+
+
+def _suite_demos(args) -> int:
+    import numpy as np
+    from common.demos import save_demos
+    from learner.data import suite
+    if args.suite not in suite.FAMILIES:
+        raise UserError(f"--suite {args.suite!r}: choose from {', '.join(suite.FAMILIES)}")
+    per_mode = 64 if args.per_mode is None else args.per_mode
+    if per_mode < 1:
+        raise UserError(f"--per-mode {per_mode}: must be >= 1")
+    if not str(args.out).endswith(".npz"):
+        raise UserError(f"--out {args.out}: a dataset of the suite is written as an .npz")
+    es = suite.generate(args.suite, per_mode, args.seed)
+    save_demos(es, args.out)
+    counts = np.bincount(es.modes, minlength=len(es.mode_names)).tolist()
+    print(json.dumps({"out": str(args.out), "suite": args.suite, "trajectories": es.num_trajectories,
+                      "per_mode": dict(zip(es.mode_names, counts)), "dim": int(es.positions[0].shape[1]),
+                      "seed": args.seed, "digest": es.digest()}, indent=2))
     return 0
 
 
@@ -339,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "such as maze3-waypoint-v0, written under MINARI_DATASETS_PATH")
     d.add_argument("--per-mode", type=int, help="episodes per mode (default: the task's demos_per_mode)")
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--suite", metavar="FAMILY", help="write a dataset of the user-style suite instead "
+                   "(petals, lanes, helices, slow, mixed; labels kept for evaluation only); --per-mode is then "
+                   "the smallest mode's size (default 64)")
     d.set_defaults(func=cmd_demos)
     return p
 

@@ -1,0 +1,57 @@
+"""The user-style dataset suite: what each family promises (dimension, modes and their sizes,
+ragged or long lengths, closed or open paths, a shared segment), and that a file of it trains."""
+import json
+
+import numpy as np
+import pytest
+
+from learner.data import suite
+
+
+def _closure(p):
+    return np.linalg.norm(p[-1] - p[0]) / np.linalg.norm(np.diff(p, axis=0), axis=1).sum()
+
+
+@pytest.mark.parametrize("family", list(suite.FAMILIES))
+def test_each_family_is_what_it_says(family):
+    es = suite.generate(family, 8, seed=3)
+    make, names, weights = suite.FAMILIES[family]
+    assert es.mode_names == names and np.bincount(es.modes).tolist() == [8 * w for w in weights]
+    assert es.env == "custom" and es.actions is None
+    dims = {p.shape[1] for p in es.positions}
+    assert dims == {3 if family in ("helices", "mixed") else 2}
+    assert es.digest() == suite.generate(family, 8, seed=3).digest() != suite.generate(family, 8, seed=4).digest()
+    lengths = np.array([len(p) for p in es.positions])
+    if family in ("helices", "mixed"):
+        assert lengths.min() <= 0.65 * lengths.max()        # ragged: 0.5x .. 1x
+    if family == "slow":
+        assert lengths.min() >= 400
+    closure = {m: np.mean([_closure(p) for p, k in zip(es.positions, es.modes) if k == m]) for m in range(len(names))}
+    if family == "petals":
+        assert all(c < 0.05 for c in closure.values())      # closed loops ...
+        assert all(np.min(np.linalg.norm(p, axis=1)) < 0.03 for p in es.positions)   # ... through the origin
+    if family == "lanes":
+        assert all(c > 0.8 for c in closure.values())       # open paths ...
+        firsts = [p[: len(p) // 3] for p in es.positions]   # ... that share their first part
+        assert max(np.abs(f[:, 1]).max() for f in firsts) < 0.05
+    if family == "mixed":
+        assert all(closure[m] < 0.05 for m in (0, 1, 2)) and all(closure[m] > 0.3 for m in (3, 4, 5))
+    assert all(np.all(np.isfinite(p)) for p in es.positions)
+
+
+def test_unknown_family_and_bad_size():
+    with pytest.raises(ValueError, match="unknown dataset family"):
+        suite.generate("figure8", 4)
+    with pytest.raises(ValueError, match="per_mode"):
+        suite.generate("lanes", 0)
+
+
+def test_demos_writes_a_suite_file_that_trains(tmp_path, capsys):
+    from learner.tools.cli import main
+    from tests.test_cli import TINY
+    out = tmp_path / "lanes.npz"
+    assert main(["demos", "--suite", "lanes", "--per-mode", "4", "--out", str(out)]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["trajectories"] == 16 and info["dim"] == 2 and set(info["per_mode"].values()) == {4}
+    assert main(["train", "--env", str(out), "--out", str(tmp_path / "run"), "--iterations", "1", *TINY]) == 0
+    assert main(["demos", "--suite", "nope", "--out", str(out)]) == 2
