@@ -305,8 +305,7 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     clusters = result.get("clusters")
     if figures_dir is not None and clusters is not None and clusters["k"] > 1 and held.positions[0].shape[1] >= 2:
         p = Path(figures_dir) / "fig_clusters.png"
-        c = scores.cluster_trajectories(gts, seed=seed)["labels"]
-        figures.plot_paths(p, list(held.positions), c, [f"cluster {i}" for i in range(clusters["k"])], None,
+        figures.plot_paths(p, list(held.positions), np.asarray(clusters["heldout_cluster"]), [f"cluster {i}" for i in range(clusters["k"])], None,
                            f"{Path(cfg.env).stem}: held-out trajectories by cluster ({clusters['k']} found)")
         result.setdefault("figures", []).append(_rel(p, run.run_dir))
     if means is not None and names is not None and len(np.unique(wmodes)) >= 2:

@@ -176,7 +176,8 @@ class TrainingSession:
         before it too (an iteration without an evaluation changes nothing)."""
         if not self.cfg.until or "eval/s_mse" not in metrics:
             return False
-        missing = [name for name, _, _ in parse_until(self.cfg.until) if f"eval/{name}" not in metrics]
+        bars = parse_until(self.cfg.until)
+        missing = [name for name, _, _ in bars if f"eval/{name}" not in metrics]
         if missing:
             if self._bars_met >= 0:
                 self.log(f"warning: until: the quick evaluation gives no {', '.join(missing)} on this task; "
@@ -184,7 +185,7 @@ class TrainingSession:
             self._bars_met = -1
             return False
         met = all(metrics[f"eval/{n}"] >= v if op == ">=" else metrics[f"eval/{n}"] <= v
-                  for n, op, v in parse_until(self.cfg.until))
+                  for n, op, v in bars)
         self._bars_met = self._bars_met + 1 if met else 0
         if self._bars_met >= 2:
             self.log(f"until {self.cfg.until}: met at two evaluations in a row (the last at iteration {it}); stopping")
