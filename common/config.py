@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import sys
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -407,14 +408,17 @@ class TrainConfig:
         """The same config with the files it names made absolute (a demonstration ``.npz`` as
         ``env``, a ``demos`` path, a ``motion_source`` file or directory), so that a run's
         ``config.toml`` finds its data from any working directory. Names that are not paths
-        here (a task name, a Minari dataset id: no '/' and no ``.npz``, ``procedural``) stay."""
+        here stay: a task name, ``procedural``, and a Minari dataset id (``demos`` that is not an
+        ``.npz`` and not an existing file or directory, or a dataset under the local datasets
+        root, ``MINARI_DATASETS_PATH``, which the reader looks at first)."""
         changes = {}
         for key in ("env", "demos", "motion_source"):
             value = getattr(self, key)
             if not value or value == "procedural" or Path(value).is_absolute():
                 continue
-            looks_like_path = value.endswith(".npz") or "/" in value or value.startswith(".")
-            if (key == "env" and value.endswith(".npz")) or (key == "demos" and looks_like_path) or \
+            local_id = key == "demos" and (minari_root() / value / "data").is_dir()
+            if (key == "env" and value.endswith(".npz")) or \
+                    (key == "demos" and not local_id and (value.endswith(".npz") or Path(value).exists())) or \
                     (key == "motion_source" and Path(value).exists()):
                 changes[key] = str(Path(value).resolve())
         return dataclasses.replace(self, **changes) if changes else self
@@ -422,6 +426,13 @@ class TrainConfig:
     @property
     def batch_size(self) -> int:
         return self.actors * self.envs_per_actor * self.horizon
+
+
+def minari_root() -> Path:
+    """Minari's local datasets root: ``MINARI_DATASETS_PATH`` or ``~/.minari/datasets`` (unlike
+    ``minari.storage.get_dataset_path`` this creates nothing)."""
+    env = os.environ.get("MINARI_DATASETS_PATH")
+    return Path(env) if env is not None else Path(os.path.expanduser("~")) / ".minari" / "datasets"
 
 
 def keys_by_area() -> dict[str, tuple[str, ...]]:

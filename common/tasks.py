@@ -6,7 +6,8 @@ evaluation labels a trajectory's mode, and the config defaults that differ by ta
 names the one module that implements it (``learner/data/tasks/<module>.py``, imported only when
 the task is used) and how a value of ``--env`` selects it:
 
-- ``match = "name"``: ``--env NAME`` exactly (``circle``, ``traffic``, ``motion``, ``maze3``);
+- ``match = "name"``: ``--env NAME`` exactly (``circle``, ``traffic``, ``motion``, ``maze3``,
+  ``highway-styles``);
 - ``match = "prefix"``: ``--env NAME:REST`` (``gym:Pendulum-v1``, any Gymnasium id), or ``NAME`` alone
   (``gym``: the environment that the demonstrations record);
 - ``match = "suffix"``: a path that ends in ``.NAME`` (``npz``: a user's demonstration file).
@@ -78,6 +79,14 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "(seed 1); bootstrapping terminations takes that cost of ending away. "
                   "100 episodes a route record in ~10 s; 60 held-out episodes and 120 prior samples evaluate "
                   "in under a minute."),
+    TaskEntry(name="highway-styles", module="highway_styles",
+              summary="three driving styles (aggressive, polite, cautious) in highway-env traffic; IDM + MOBIL "
+                      "experts",
+              defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 90),
+                        ("eval_samples", 120)),
+              why="The corrective term moves position histories; a Gymnasium observation is not one. 100 "
+                  "episodes a style record in ~11 s; 30 held-out episodes a style give the 5th-95th percentile "
+                  "ranges of the precision rule."),
     TaskEntry(name="gym", module="gym", match="prefix",
               summary="any Gymnasium environment with a Box action, demonstrations from --demos (gym alone: the "
                       "environment the dataset records)",

@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from common.atomic import fsync_dir
+from common.config import minari_root
 from common.demos import DemoFileError, frozen_copy
 
 __all__ = [
@@ -105,14 +106,8 @@ def _imports(what: str):
 
 
 def datasets_root() -> Path:
-    """Minari's local datasets root: ``MINARI_DATASETS_PATH`` or ``~/.minari/datasets``.
-
-    Unlike ``minari.storage.get_dataset_path`` this creates nothing.
-    """
-    env = os.environ.get("MINARI_DATASETS_PATH")
-    if env is not None:
-        return Path(env)
-    return Path(os.path.expanduser("~")) / ".minari" / "datasets"
+    """Minari's local datasets root (:func:`common.config.minari_root`)."""
+    return minari_root()
 
 
 def _local_dataset_ids(root: Path, limit: int = 200) -> list[str]:

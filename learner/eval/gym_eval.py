@@ -20,6 +20,7 @@ demonstrations for the MSE scores, as on the kinematic tasks.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -49,18 +50,35 @@ class GymRollouts:
     def paths(self) -> list[np.ndarray]:
         return [p[: n + 1] for p, n in zip(self.positions, self.lengths)]
 
+    def episodes(self) -> list[np.ndarray]:
+        """Each rollout's observations (T_i + 1, obs_dim)."""
+        return [o[: n + 1] for o, n in zip(self.observations, self.lengths)]
+
+
+def judge_rollouts(info, r: GymRollouts, held, max_steps: int):
+    """(labels or None, Judgement or None) of rollouts ``r``: the task's judge where it has one,
+    else its labeller of positions, else neither."""
+    if info.judge is not None:
+        j = info.judge(r.episodes(), r.lengths < max_steps, held)
+        return np.asarray(j.labels, dtype=np.int64), j
+    if info.label is not None:
+        return np.array([info.label(p) for p in r.paths()], dtype=np.int64), None
+    return None, None
+
 
 @torch.no_grad()
 def rollout_gym(nets, spec, z: np.ndarray, *, rng: np.random.Generator, deterministic: bool,
-                seeds: np.ndarray | None = None, max_steps: int | None = None) -> GymRollouts:
+                seeds: np.ndarray | None = None, max_steps: int | None = None, positions=None) -> GymRollouts:
     """Roll out one episode per code (row of ``z``) in ``spec``'s environment, from resets with
-    ``seeds`` (one per code) or seeds drawn from ``rng``."""
+    ``seeds`` (one per code) or seeds drawn from ``rng``; ``positions`` (one episode's
+    observations -> its positions) replaces the spec's position columns."""
     z = np.atleast_2d(np.asarray(z, dtype=np.float32))
     parts = []
     for c0 in range(0, len(z), MAX_BATCH):
         sl = slice(c0, min(len(z), c0 + MAX_BATCH))
         parts.append(_rollout_batch(nets, spec, z[sl], rng, deterministic,
-                                    None if seeds is None else np.asarray(seeds)[sl], max_steps or spec.max_steps))
+                                    None if seeds is None else np.asarray(seeds)[sl], max_steps or spec.max_steps,
+                                    positions))
     T = max(p.actions.shape[1] for p in parts)
 
     def padded(a: np.ndarray, length: int) -> np.ndarray:   # NaN rows after the batch's last step
@@ -72,7 +90,7 @@ def rollout_gym(nets, spec, z: np.ndarray, *, rng: np.random.Generator, determin
                        success=np.concatenate([p.success for p in parts]))
 
 
-def _rollout_batch(nets, spec, z, rng, deterministic, seeds, steps) -> GymRollouts:
+def _rollout_batch(nets, spec, z, rng, deterministic, seeds, steps, positions=None) -> GymRollouts:
     K = len(z)
     env = GymVecEnv(spec, K, rng)
     try:
@@ -103,9 +121,15 @@ def _rollout_batch(nets, spec, z, rng, deterministic, seeds, steps) -> GymRollou
                 break
     finally:
         env.close()
-    P = np.full(O.shape[:2] + (spec.dim,), np.nan)
     ok = np.all(np.isfinite(O), axis=-1)
-    P[ok] = spec.positions(O[ok])
+    if positions is None:
+        P = np.full(O.shape[:2] + (spec.dim,), np.nan)
+        P[ok] = spec.positions(O[ok])
+    else:                                   # per episode (its finite rows are a prefix)
+        per = [positions(O[k, ok[k]]) for k in range(K)]
+        P = np.full(O.shape[:2] + (per[0].shape[1],), np.nan)
+        for k in range(K):
+            P[k, : len(per[k])] = per[k]
     return GymRollouts(observations=O, actions=A, positions=P, lengths=lengths, success=success)
 
 
@@ -137,13 +161,19 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
 
     # prior samples ---------------------------------------------------------------------------
     z = rng.standard_normal((K, cfg.latent_dim))
-    prior = rollout_gym(nets, spec, z, rng=rng, deterministic=det)
+    prior = rollout_gym(nets, spec, z, rng=rng, deterministic=det, positions=info.positions)
     paths = prior.paths()
     normed = [scores.normalize(p, low, high) for p in paths]
     acc_s = scores.MinMseAccumulator(gts)
     for i in range(n_gt):
         acc_s.update(np.full(K, i), np.stack([_aligned(p, len(gts[i])) for p in normed]))
-    if info.path_tolerance is not None:
+    judged = None
+    if info.judge is not None:
+        judged_labels, judged = judge_rollouts(info, prior, held, spec.max_steps)
+        dist, precise = np.asarray(judged.distance, dtype=np.float64), np.asarray(judged.precise, dtype=bool)
+        if judged.success is not None:
+            prior = dataclasses.replace(prior, success=np.asarray(judged.success, dtype=bool))
+    elif info.path_tolerance is not None:
         dist = np.array([min(scores.path_distance(p, g) for g in held.positions) for p in paths])
         precise = dist <= info.path_tolerance
     else:
@@ -155,15 +185,19 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         "heldout_trajectories": n_gt, "samples": K, "deterministic_policy": det, "model": cfg.model,
         "s_mse": acc_s.mean(), "s_mse_x1e3": acc_s.mean() * 1e3,
         "precision": float(precise.mean()),
-        "precision_rule": (f"path distance <= {info.path_tolerance}" if info.path_tolerance is not None
-                           else f"MSE < {cfg.eval_precision_mse}"),
+        "precision_rule": (judged.rule if judged is not None else f"path distance <= {info.path_tolerance}"
+                           if info.path_tolerance is not None else f"MSE < {cfg.eval_precision_mse}"),
         "success": float(prior.success.mean()), "episode_length": float(prior.lengths.mean()),
         "sample_distance": [round(float(v), 6) for v in dist],
         "model_size_mb": model_size_mb(nets),
     }
+    if judged is not None:
+        result.update(judged.extra)
     names = info.mode_names or held.mode_names
     labels = None
-    if info.label is not None:
+    if judged is not None:
+        labels = judged_labels
+    elif info.label is not None:
         labels = np.array([info.label(p) for p in paths], dtype=np.int64)
     elif held.modes is not None:    # no labeller: the mode of the nearest held-out demonstration
         near, _ = scores.nearest_reference(normed, gts)
@@ -179,10 +213,14 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
                                        for m, n in enumerate(names)}
         result["success_by_mode"] = {n: (float(prior.success[labels == m].mean()) if np.any(labels == m) else None)
                                      for m, n in enumerate(names)}
-        if info.label is not None and held.modes is not None:     # does the labeller agree with the recording?
+        if judged is not None and held.modes is not None:
+            j = info.judge(list(held.observations), np.zeros(held.num_trajectories, dtype=bool), held)
+            result["heldout_label_agreement"] = float(np.mean(np.asarray(j.labels) == held.modes))
+        elif info.label is not None and held.modes is not None:     # does the labeller agree with the recording?
             held_labels = np.array([info.label(p) for p in held.positions])
             result["heldout_label_agreement"] = float(np.mean(held_labels == held.modes))
-        result["mode_rule"] = "the task's labeller" if info.label is not None else "nearest held-out demonstration"
+        result["mode_rule"] = ("the task's judge" if judged is not None else "the task's labeller"
+                               if info.label is not None else "nearest held-out demonstration")
     else:
         result["mode_coverage"] = None
 
@@ -194,7 +232,7 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         mu, logvar = posterior_codes(nets, arrays, traj, rng)
         zr = reparameterize(mu, logvar, rng.standard_normal(mu.shape))
         rec = rollout_gym(nets, spec, zr, rng=rng, deterministic=det,
-                          seeds=None if seeds is None else seeds[traj])
+                          seeds=None if seeds is None else seeds[traj], positions=info.positions)
         acc_r = scores.MinMseAccumulator(gts)
         rpaths = [scores.normalize(p, low, high) for p in rec.paths()]
         for i in range(n_gt):
@@ -203,6 +241,9 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         result["r_mse"] = acc_r.mean()
         result["r_mse_x1e3"] = acc_r.mean() * 1e3
         result["reconstruction_success"] = float(rec.success.mean())
+        if judged is not None and held.modes is not None:      # does a held-out window's code keep its mode?
+            rec_labels, _ = judge_rollouts(info, rec, held, spec.max_steps)
+            result["reconstruction_mode_agreement"] = float(np.mean(rec_labels == held.modes[traj]))
         result["reconstructions_per_trajectory"] = RECONSTRUCTIONS
         result["reconstruction_starts"] = "recorded reset seeds" if seeds is not None else "fresh resets"
         wtraj = np.repeat(np.arange(n_gt), 8)
@@ -211,7 +252,8 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         if held.modes is not None and len(np.unique(held.modes)) > 1:
             result["silhouette"] = scores.silhouette(codes[0], held.modes[wtraj])
     if figures_dir is not None:
-        result["figures"] = [rel(p, run.run_dir) for p in _figures(run, paths, labels, names, held, figures_dir, codes)]
+        result["figures"] = [rel(p, run.run_dir) for p in _figures(run, paths, labels, names, held, figures_dir, codes,
+                                                                       prior.episodes())]
     if codes is not None and names and held.modes is not None and len(np.unique(held.modes)) > 1:
         result.update(_interpolation(run, codes[0], held.modes[wtraj], list(names), low, high, figures_dir,
                                      np.random.default_rng([seed, 2027])))
@@ -232,7 +274,7 @@ def _interpolation(run, means, wmodes, names, low, high, figures_dir, rng) -> di
 
         def rollout(z):
             r = rollout_gym(run.nets, spec, z, rng=rng, deterministic=cfg.eval_deterministic,
-                            seeds=np.full(len(z), reset))
+                            seeds=np.full(len(z), reset), positions=info.positions)
             got["r"] = r
             return np.stack([scores.align(p, r.positions.shape[1]) for p in r.paths()])
         keep = (wmodes == a) | (wmodes == b)
@@ -241,7 +283,7 @@ def _interpolation(run, means, wmodes, names, low, high, figures_dir, rng) -> di
         rec.pop("_positions")
         r = got["r"]
         rec["success"] = r.success.astype(bool).tolist()
-        route = None if info.label is None else np.array([info.label(p) for p in r.paths()])
+        route, _ = judge_rollouts(info, r, run.task.heldout, spec.max_steps)
         if route is not None:
             rec["modes"] = [names[m] if m >= 0 else "none" for m in route]
         if figures_dir is not None:
@@ -265,7 +307,7 @@ def _balanced(modes: np.ndarray | None, n: int) -> np.ndarray:
     return np.sort(np.lexsort((modes, rank))[:n])
 
 
-def _figures(run, paths, labels, names, held, out: Path, codes) -> list[Path]:
+def _figures(run, paths, labels, names, held, out: Path, codes, episodes) -> list[Path]:
     from learner.eval import figures
     out.mkdir(parents=True, exist_ok=True)
     info, files = run.task.gym, []
@@ -282,6 +324,8 @@ def _figures(run, paths, labels, names, held, out: Path, codes) -> list[Path]:
         wmodes = None if held.modes is None else np.repeat(held.modes, 8)
         figures.plot_latent(p, codes[0], wmodes, names, f"{run.cfg.env}: encoder means of held-out data")
         files.append(p)
+    if info.figures is not None:
+        files += info.figures(out, episodes, labels, names, f"{run.cfg.env}: prior samples (iteration {run.iteration})")
     return files
 
 
@@ -291,16 +335,20 @@ def generate_gym(run, z: np.ndarray, *, steps: int | None, out_npz: Path, out_pn
     info = run.task.gym
     rng = np.random.default_rng(seed)
     z = np.atleast_2d(np.asarray(z, dtype=np.float64))
-    r = rollout_gym(run.nets, run.task.spec, z, rng=rng, deterministic=run.cfg.eval_deterministic, max_steps=steps)
+    r = rollout_gym(run.nets, run.task.spec, z, rng=rng, deterministic=run.cfg.eval_deterministic, max_steps=steps,
+                    positions=info.positions)
     atomic_write(out_npz, lambda fh: np.savez(fh, observations=r.observations, actions=r.actions, lengths=r.lengths,
                                               positions=r.positions, success=r.success, z=z))
     paths = r.paths()
-    labels = None if info.label is None else np.array([info.label(p) for p in paths])
+    labels, _ = judge_rollouts(info, r, run.task.heldout, steps or run.task.spec.max_steps)
     from learner.eval import figures
     figures.plot_paths(out_png, paths, labels, info.mode_names, info.draw_background,
                        f"{run.cfg.env}: generated trajectories")
     out = {"npz": str(out_npz), "png": str(out_png), "steps": int(r.observations.shape[1] - 1),
            "z": z.tolist(), "lengths": r.lengths.tolist(), "success": r.success.tolist()}
+    if info.figures is not None:
+        out["figures"] = [str(p) for p in info.figures(Path(out_png).parent, r.episodes(), labels, info.mode_names,
+                                                        f"{run.cfg.env}: generated", stem=Path(out_png).stem)]
     if labels is not None:
         out["modes"] = [info.mode_names[m] if m >= 0 else "none" for m in labels]
     return out

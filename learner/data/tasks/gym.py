@@ -37,7 +37,8 @@ from learner.data.task import Task, heldout_split
 REGISTERING_PACKAGES = {"PointMaze": "gymnasium_robotics", "AntMaze": "gymnasium_robotics",
                         "Adroit": "gymnasium_robotics", "Fetch": "gymnasium_robotics",
                         "FrankaKitchen": "gymnasium_robotics", "highway": "highway_env",
-                        "merge": "highway_env", "roundabout": "highway_env", "intersection": "highway_env"}
+                        "merge": "highway_env", "roundabout": "highway_env", "intersection": "highway_env",
+                        "mmgail/highway-fast": "common.highway"}
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,32 @@ class GymTaskInfo:
     draw_background: Callable | None = None
     """``draw_background(ax)`` draws the environment under the figures (maze3: the walls)."""
     position_label: str = "position"
+    positions: Callable[[np.ndarray], np.ndarray] | None = None
+    """One episode's observations (T + 1, obs_dim) -> its positions (T + 1, dim), where a task's
+    position is not a set of columns (highway-styles: dead-reckoned); None: the spec's columns."""
+    judge: Callable | None = None
+    """``judge(observations, ended, heldout) -> Judgement``: a task's own mode and precision rule for
+    rollouts (observations of each, whether each ended before the time limit); it replaces the
+    labeller and the path or MSE rule (highway-styles: driving statistics)."""
+    figures: Callable | None = None
+    """``figures(out_dir, observations, labels, names, title) -> [paths]``: a task's own figures of
+    rollouts, drawn beside the generic ones."""
+
+    def episode_positions(self, spec: GymSpec, observations: np.ndarray) -> np.ndarray:
+        """Positions of one episode's observations (finite rows only)."""
+        return spec.positions(observations) if self.positions is None else self.positions(observations)
+
+
+@dataclass(frozen=True)
+class Judgement:
+    """A task's verdict on K rollouts (see :attr:`GymTaskInfo.judge`)."""
+    labels: np.ndarray          # (K,) mode index, -1 = none
+    precise: np.ndarray         # (K,) bool
+    distance: np.ndarray        # (K,) how far each is from what its mode's demonstrations do (task's units)
+    rule: str                   # the precision rule, in words
+    extra: dict                 # more results (JSON data), merged into the evaluation
+    success: np.ndarray | None = None
+    """(K,) bool, the task's success where the environment reports none (highway: no crash, on the road)."""
 
 
 def register_module(env_id: str) -> str | None:
@@ -191,13 +218,14 @@ def save_npz(rec: Recorded, path) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-def expert_set(rec: Recorded, spec: GymSpec, idx: np.ndarray, name: str) -> ExpertSet:
-    """Episodes ``idx`` of ``rec`` as an ExpertSet: observations as the states, the spec's
+def expert_set(rec: Recorded, spec: GymSpec, idx: np.ndarray, name: str, info: GymTaskInfo | None = None) -> ExpertSet:
+    """Episodes ``idx`` of ``rec`` as an ExpertSet: observations as the states, the task's
     positions (for evaluation and figures), the actions."""
     idx = np.asarray(idx, dtype=np.int64)
     obs = tuple(rec.observations[i] for i in idx)
+    info = info or GymTaskInfo()
     try:
-        return ExpertSet(positions=tuple(spec.positions(o) for o in obs), actions=tuple(rec.actions[i] for i in idx),
+        return ExpertSet(positions=tuple(info.episode_positions(spec, o) for o in obs), actions=tuple(rec.actions[i] for i in idx),
                          modes=None if rec.modes is None else rec.modes[idx], mode_names=rec.mode_names,
                          env=spec.name, source=f"{name}:{rec.source}", observations=obs)
     except ValueError as exc:
@@ -232,18 +260,18 @@ def build_gym_task(cfg: TrainConfig, spec: GymSpec, train: Recorded, heldout: Re
     check_config(cfg, spec)
     check_fits(train, spec)
     n = len(train.observations)
+    info = info or GymTaskInfo(mode_names=train.mode_names)
     if heldout is None:
         tr, ho = heldout_split(n, cfg, train.source)
-        held_set = expert_set(train, spec, ho, "heldout")
+        held_set = expert_set(train, spec, ho, "heldout", info)
         seeds = None if train.seeds is None else train.seeds[ho]
     else:
         check_fits(heldout, spec)
         tr = np.arange(n)
-        held_set = expert_set(heldout, spec, np.arange(len(heldout.observations)), "heldout")
+        held_set = expert_set(heldout, spec, np.arange(len(heldout.observations)), "heldout", info)
         seeds = heldout.seeds
-    info = info or GymTaskInfo(mode_names=train.mode_names)
     info = GymTaskInfo(**{**info.__dict__, "heldout_seeds": seeds})
-    return Task(spec=spec, train=expert_set(train, spec, tr, "train"), heldout=held_set, gym=info)
+    return Task(spec=spec, train=expert_set(train, spec, tr, "train", info), heldout=held_set, gym=info)
 
 
 def load(cfg: TrainConfig, run_dir=None, *, log=print, must_have_manifold: bool = False) -> Task:

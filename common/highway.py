@@ -1,0 +1,91 @@
+"""highway-env's ``highway-v0`` with a numpy Kinematics observation, as a Gymnasium id that the
+learner and every actor can build: ``mmgail/highway-fast-v0`` (registered when this module is
+imported; a :class:`common.gym_env.GymSpec` names this module as its ``register``).
+
+highway-env's own Kinematics observation builds pandas DataFrames at every step (3-5 ms on the
+project's machine, most of a step's cost with 10 vehicles). :class:`FastKinematics` computes the
+same array with numpy: the same vehicles (``Road.close_objects_to``), the same relative
+coordinates, the same normalisation (``utils.lmap`` of the same ranges, in float64, then the clip
+and the cast to float32), the same zero rows for missing vehicles. ``tests/test_highway.py``
+checks it equal to the stock observation, bit for bit, step by step over whole episodes. The
+environment is ``HighwayEnv`` otherwise unchanged: same road, traffic, dynamics and random draws,
+so an episode replayed from its seed and actions in a stock ``highway-v0`` is the same episode.
+
+``highway_env`` is imported only here, and only where a highway task is used (a GymSpec imports
+this module before it makes the environment; a missing package is a one-line error there that
+names the extra).
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+from highway_env import utils as _hw_utils
+from highway_env.envs.common.observation import KinematicObservation
+from highway_env.envs.highway_env import HighwayEnv
+from highway_env.road.lane import AbstractLane
+from highway_env.vehicle.kinematics import Vehicle
+
+ENV_ID = "mmgail/highway-fast-v0"
+
+
+class FastKinematics(KinematicObservation):
+    """``KinematicObservation.observe`` without pandas (same values; see the module docstring).
+    Supports the options the stock class has except ``order = "shuffled"`` and features other
+    than presence, x, y, vx, vy, which fall back to the stock code."""
+
+    _FAST_FEATURES = ("presence", "x", "y", "vx", "vy")
+
+    def observe(self) -> np.ndarray:
+        if not self.env.road:
+            return np.zeros(self.space().shape)
+        if self.order != "sorted" or any(f not in self._FAST_FEATURES for f in self.features):
+            return super().observe()
+        ego = self.observer_vehicle
+        rows = [self._row(ego, None)]
+        close = self.env.road.close_objects_to(ego, self.env.PERCEPTION_DISTANCE, count=self.vehicles_count - 1,
+                                               see_behind=self.see_behind, sort=True,
+                                               vehicles_only=not self.include_obstacles)
+        if close:
+            origin = ego if not self.absolute else None
+            rows += [self._row(v, origin) for v in close[-self.vehicles_count + 1:]]
+        obs = np.array(rows, dtype=np.float64)
+        if self.normalize:
+            self._normalize(obs)
+        if len(obs) < self.vehicles_count:
+            obs = np.concatenate([obs, np.zeros((self.vehicles_count - len(obs), len(self.features)))])
+        return obs.astype(self.space().dtype)
+
+    def _row(self, v, origin) -> list[float]:
+        d = {"presence": 1.0, "x": v.position[0], "y": v.position[1], "vx": v.velocity[0], "vy": v.velocity[1]}
+        if origin is not None:
+            o = {"x": origin.position[0], "y": origin.position[1], "vx": origin.velocity[0], "vy": origin.velocity[1]}
+            for key in ("x", "y", "vx", "vy"):
+                d[key] -= o[key]
+        return [d[f] for f in self.features]
+
+    def _normalize(self, obs: np.ndarray) -> None:
+        if not self.features_range:        # the stock ranges: +-5 and +-2 maximum speeds, the road's width
+            lanes = len(self.env.road.network.all_side_lanes(self.observer_vehicle.lane_index))
+            top, width = Vehicle.MAX_SPEED, AbstractLane.DEFAULT_WIDTH
+            self.features_range = {"x": [-5.0 * top, 5.0 * top], "y": [-width * lanes, width * lanes],
+                                   "vx": [-2 * top, 2 * top], "vy": [-2 * top, 2 * top]}
+        for j, feature in enumerate(self.features):
+            if feature in self.features_range:
+                lo, hi = self.features_range[feature]
+                obs[:, j] = _hw_utils.lmap(obs[:, j], [lo, hi], [-1, 1])
+                if self.clip:
+                    obs[:, j] = np.clip(obs[:, j], -1, 1)
+
+
+class HighwayFastEnv(HighwayEnv):
+    """``HighwayEnv`` whose Kinematics observation is :class:`FastKinematics`."""
+
+    def define_spaces(self) -> None:
+        super().define_spaces()
+        if type(self.observation_type) is KinematicObservation:
+            self.observation_type.__class__ = FastKinematics
+
+
+if ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=ENV_ID, entry_point=f"{__name__}:HighwayFastEnv")

@@ -1,0 +1,208 @@
+"""highway-styles: the fast observation against highway-env's own, the style experts, the
+statistics and the judge against hand-computed values, and the task end to end on a tiny budget."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("highway_env")
+pytest.importorskip("minari")
+
+import gymnasium  # noqa: E402
+
+from learner.data import highway  # noqa: E402
+from learner.data.tasks import highway_styles as task  # noqa: E402
+from learner.tools.cli import main  # noqa: E402
+
+TINY = ["--runtime", "inline", "--metrics-port", "-1", "--set", "horizon=16", "--set", "compile=off",
+        "--set", "actors=2", "--set", "minibatch=16", "--set", "disc_minibatch=16", "--set", "sia_pairs=4",
+        "--set", "vae_windows=4", "--set", "mmd_windows=8", "--set", "demos_per_mode=4",
+        "--set", "eval_trajectories=9"]
+
+
+@pytest.fixture(autouse=True)
+def _datasets(tmp_path, monkeypatch):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "datasets"))
+
+
+def _stock_env():
+    import highway_env  # noqa: F401
+    return gymnasium.make("highway-v0", max_episode_steps=highway.MAX_STEPS, **highway.env_kwargs())
+
+
+def test_the_registered_id_is_the_one_the_task_names():
+    import common.highway as fast
+    assert fast.ENV_ID == highway.ENV_ID and highway.ENV_ID in gymnasium.registry
+
+
+def test_fast_observation_equals_the_stock_one_bit_for_bit():
+    """Same seeds, same actions (the expert's, then random ones that crash or leave the road):
+    every observation, reward and flag of the fast environment equals stock highway-v0's."""
+    fast, stock = highway.make_env(), _stock_env()
+    rng = np.random.default_rng(0)
+    steps = 0
+    try:
+        for ep in range(6):
+            expert = highway.StyleExpert(highway.STYLES[ep % 3]) if ep < 3 else None
+            of, _ = fast.reset(seed=100 + ep)
+            os_, _ = stock.reset(seed=100 + ep)
+            assert of.dtype == os_.dtype == np.float32 and np.array_equal(of, os_)
+            if expert is not None:
+                expert.reset(fast)
+            while True:
+                a = expert(fast) if expert is not None else rng.uniform(-1, 1, 2)
+                a = a.astype(np.float32)
+                rf, rs = fast.step(a), stock.step(a)
+                steps += 1
+                assert np.array_equal(rf[0], rs[0]), (ep, steps)
+                assert rf[1:4] == rs[1:4]
+                if rf[2] or rf[3]:
+                    break
+    finally:
+        fast.close()
+        stock.close()
+    assert steps > 100
+
+
+def test_recorded_actions_replayed_open_loop_in_stock_highway_give_the_same_episode():
+    """The expert draws no random numbers and the ego stays a plain Vehicle, so its recorded
+    actions, replayed from the reset seed in a stock environment, give the same observations."""
+    episodes = highway.record(2, seed=5)
+    env = _stock_env()
+    try:
+        for ep in episodes:
+            obs, _ = env.reset(seed=ep.seed)
+            got = [obs]
+            for a in ep.actions:
+                obs, *_ = env.step(a.astype(np.float32))
+                got.append(obs)
+            assert np.array_equal(np.stack(got).astype(np.float64), ep.observations), ep.mode
+    finally:
+        env.close()
+
+
+def test_the_three_experts_drive_three_separable_styles():
+    eps = highway.record(6, seed=1)
+    assert [e.mode for e in eps] == [0] * 6 + [1] * 6 + [2] * 6
+    assert all(e.length == highway.MAX_STEPS and not e.crashed for e in eps)
+    stats = np.array([highway.episode_stats(e.observations.reshape(e.length + 1, -1)) for e in eps])
+    speed = [stats[6 * m:6 * m + 6, 0].mean() for m in range(3)]
+    assert speed[0] > speed[1] + 2 > speed[2] + 4          # aggressive > polite > cautious
+    assert 17 < speed[2] < 20                               # cautious aims for 18 m/s from a 25 m/s start
+    assert np.all(stats[12:, 1] == 0)                       # the cautious expert never changes lane
+    hw = [np.nanmean(stats[6 * m:6 * m + 6, 2]) for m in range(3)]
+    assert hw[0] + 0.5 < hw[2]          # aggressive follows closer than cautious (sd ~0.5-1 s a style)
+    for e in eps:
+        assert np.all(np.abs(e.actions) <= 1)
+
+
+def _obs(ego, others=()):
+    """Flat observations (T + 1, 20) from the ego's (x, y, vx, vy) in metres and m/s per step and
+    other cars' relative (dx, dy, dvx, dvy) per step (a list per step), normalised as highway-env does."""
+    T1 = len(ego)
+    o = np.zeros((T1, highway.OBSERVED, 4))
+    scale = np.array([highway.X_RANGE, highway.Y_RANGE, highway.V_RANGE, highway.V_RANGE])
+    for t in range(T1):
+        o[t, 0] = np.asarray(ego[t]) / scale
+        for j, v in enumerate(others[t] if others else ()):
+            o[t, 1 + j] = np.asarray(v) / scale
+    return o.reshape(T1, -1)
+
+
+def test_episode_statistics_against_hand_values():
+    # ego at 20 m/s, then 30 m/s; lanes 0, 0, 1, 1, 0 (y = 0, 1, 4.2, 4, 0.5): two lane changes
+    ego = [(0, 0, 20, 0), (4, 1, 20, 0), (8, 4.2, 30, 0), (14, 4, 30, 0), (20, 0.5, 30, 0)]
+    others = [[(40, 0.5, 0, 0)],                        # ahead in lane: gap 40 m at 20 m/s -> 2 s
+              [(30, 5.0, 0, 0), (60, 1.0, 0, 0)],       # the first is a lane away; 60 m at 20 -> 3 s
+              [(-10, 0, 0, 0)],                         # behind: no headway at this step
+              [(45, -1.0, 0, 0), (90, 0.0, 0, 0)],      # nearest ahead in lane: 45 m at 30 -> 1.5 s
+              []]
+    s = highway.episode_stats(_obs(ego, others))
+    assert s[0] == pytest.approx((20 + 20 + 30 + 30 + 30) / 5)
+    assert s[1] == 2
+    assert s[2] == pytest.approx((2 + 3 + 1.5) / 3)
+    none_ahead = highway.episode_stats(_obs(ego))
+    assert math.isnan(none_ahead[2])
+
+
+def test_positions_are_dead_reckoned_from_the_observed_speed():
+    ego = [(0, 0, 20, 0), (4, 1, 25, 0), (9, 4, 10, 0)]
+    p = highway.positions(_obs(ego))
+    np.testing.assert_allclose(p, [[0, 0], [20 / 5, 1], [20 / 5 + 25 / 5, 4]], atol=1e-12)
+
+
+class _Held:
+    def __init__(self, observations, modes):
+        self.observations = tuple(observations)
+        self.modes = np.asarray(modes)
+        self.num_trajectories = len(self.observations)
+
+
+def _steady(speed, lane_y=0.0, gap=None, T=10):
+    ego = [(speed * t / 5, lane_y, speed, 0) for t in range(T + 1)]
+    others = [[(gap, 0, 0, 0)] if gap else [] for _ in range(T + 1)]
+    return _obs(ego, others)
+
+
+def test_the_judge_labels_by_the_nearest_style_and_checks_the_ranges():
+    """Held-out styles: A at 28-32 m/s with a 40 m gap, B at 18-22 m/s with a 60 m gap. A rollout
+    at 30 m/s with the A gap is A and precise; at 25 m/s it is nearer A (by A's own spread) but
+    outside A's range; one at 20 m/s that ended early (a crash) is B and not precise."""
+    held = _Held([_steady(v, gap=40) for v in (28, 29, 30, 31, 32)] +
+                 [_steady(v, gap=60) for v in (18, 19, 20, 21, 22)], [0] * 5 + [1] * 5)
+    j = task.judge([_steady(30, gap=40), _steady(26, gap=40), _steady(20, gap=60)], [False, False, True], held)
+    assert j.labels.tolist() == [0, 0, 1]
+    assert j.precise.tolist() == [True, False, False]
+    assert j.success.tolist() == [True, True, False]
+    assert j.extra["crash_rate"] == pytest.approx(1 / 3)
+    # by hand: per statistic (speed, lane changes, headway) of style A, mean and sd floored at
+    # max(0.1 x the sd over all ten, the absolute minimum); lane changes are 0 everywhere
+    va, vall = np.array([28, 29, 30, 31, 32.0]), np.array([28, 29, 30, 31, 32, 18, 19, 20, 21, 22.0])
+    hall = np.concatenate([40 / va, 60 / vall[5:]])
+    sd_speed = max(va.std(), 0.1 * vall.std(), 0.1)
+    sd_head = max((40 / va).std(), 0.1 * hall.std(), 0.05)
+    for k, v in ((0, 30.0), (1, 26.0)):
+        want = math.hypot((v - va.mean()) / sd_speed, (40 / v - (40 / va).mean()) / sd_head)
+        assert j.distance[k] == pytest.approx(want, rel=1e-9)
+    assert j.extra["style_statistics"]["aggressive"]["demonstrations"]["speed"] == pytest.approx(30)
+
+
+def test_highway_styles_trains_evaluates_and_generates(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--env", "highway-styles", "--iterations", "2", "--out", str(run), *TINY]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--samples", "6"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["environment"] == highway.ENV_ID and res["samples"] == 6
+    assert set(res["mode_coverage"]) == {*highway.STYLE_NAMES, "none"}
+    assert 0 <= res["precision"] <= 1 and 0 <= res["crash_rate"] <= 1 and res["r_mse"] >= 0
+    assert res["success"] == pytest.approx(1 - res["crash_rate"])
+    assert res["heldout_label_agreement"] >= 2 / 3
+    assert len(res["sample_statistics"]) == 6 and "percentiles" in res["precision_rule"]
+    assert {"fig_highway_lane_speed.png", "fig_highway_strip.png"} <= set(res["figures"])
+    assert main(["generate", str(run), "--samples", "3"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    g = np.load(info["npz"])
+    assert g["observations"].shape[0] == 3 and g["observations"].shape[2] == 20
+    assert g["positions"].shape[:2] == g["observations"].shape[:2] and g["positions"].shape[2] == 2
+    n = int(g["lengths"][0])
+    np.testing.assert_allclose(g["positions"][0, : n + 1], highway.positions(g["observations"][0, : n + 1]))
+    assert len(info["figures"]) == 2 and all(Path(p).is_file() for p in info["figures"])
+
+
+def test_recorded_dataset_keeps_the_styles_and_trains_with_demos(tmp_path, capsys):
+    assert main(["demos", "--env", "highway-styles", "--per-mode", "3", "--out", "mmgail/hw-v0"]) == 0
+    capsys.readouterr()
+    from learner.data.minari_io import read_minari
+    rec = read_minari("mmgail/hw-v0")
+    assert rec.env_id == highway.ENV_ID and rec.modes.tolist() == [0] * 3 + [1] * 3 + [2] * 3
+    assert tuple(rec.mode_names) == highway.STYLE_NAMES
+    run = tmp_path / "run"
+    assert main(["train", "--env", "highway-styles", "--demos", "mmgail/hw-v0", "--iterations", "1",
+                 "--out", str(run), "--set", "heldout_fraction=0.34", *TINY]) == 0
+    assert 'demos = "mmgail/hw-v0"' in (run / "config.toml").read_text()   # an id stays an id
