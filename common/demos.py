@@ -42,6 +42,7 @@ from common.atomic import atomic_write
 __all__ = [
     "ExpertSet",
     "DemoFileError",
+    "DemoRuleError",
     "save_demos",
     "load_demos",
 ]
@@ -58,6 +59,107 @@ def frozen_copy(arr: np.ndarray, dtype) -> np.ndarray:
     out = np.array(arr, dtype=dtype)  # always a private copy
     out.setflags(write=False)
     return out
+
+
+class DemoRuleError(ValueError):
+    """Data that breaks a rule of :class:`ExpertSet`: ``field`` names the part (positions,
+    actions, observations, modes, mode_names, env, source) and ``reason`` says how, with the
+    trajectory and time step where they apply. The rules are written once, here; the file
+    loader builds an ExpertSet and reports its verdict under the file's key."""
+
+    def __init__(self, field: str, reason: str):
+        super().__init__(f"ExpertSet.{field}: {reason}")
+        self.field, self.reason = field, reason
+
+
+def _trajectories(field: str, value, what: str) -> list[np.ndarray]:
+    if isinstance(value, np.ndarray) or not isinstance(value, (tuple, list)):
+        raise DemoRuleError(field, f"must be a tuple of {what} arrays")
+    return [np.asarray(v) for v in value]
+
+
+def _finite(field: str, i: int, arr: np.ndarray) -> None:
+    bad = np.flatnonzero(~np.all(np.isfinite(arr.reshape(len(arr), -1)), axis=1))
+    if bad.size:
+        raise DemoRuleError(field, f"trajectory {i}, time step {int(bad[0])}: non-finite value (NaN or inf)")
+
+
+def _check_positions(value) -> tuple[np.ndarray, ...]:
+    arrs = _trajectories("positions", value, "(L_i, d)")
+    if not arrs:
+        raise DemoRuleError("positions", "needs at least one trajectory")
+    out: list[np.ndarray] = []
+    for i, arr in enumerate(arrs):
+        if arr.dtype.kind not in "fiu":
+            raise DemoRuleError("positions", f"trajectory {i} is not numeric ({arr.dtype})")
+        if arr.ndim != 2 or arr.shape[1] < 1:
+            raise DemoRuleError("positions", f"trajectory {i} must be 2-D (L, d), got shape {arr.shape}")
+        if out and arr.shape[1] != out[0].shape[1]:
+            raise DemoRuleError("positions", f"trajectory {i} has dimension {arr.shape[1]}, trajectory 0 has "
+                                             f"{out[0].shape[1]}")
+        if arr.shape[0] < 2:
+            raise DemoRuleError("positions", f"trajectory {i} has {arr.shape[0]} points, needs at least 2")
+        _finite("positions", i, arr)
+        out.append(frozen_copy(arr, np.float64))
+    return tuple(out)
+
+
+def _check_observations(value, positions) -> tuple[np.ndarray, ...]:
+    arrs = _trajectories("observations", value, "(L_i, obs_dim)")
+    if len(arrs) != len(positions):
+        raise DemoRuleError("observations", f"{len(arrs)} trajectories, positions has {len(positions)}")
+    width = arrs[0].shape[1] if arrs[0].ndim == 2 else -1
+    out = []
+    for i, (arr, p) in enumerate(zip(arrs, positions)):
+        if arr.dtype.kind not in "fiu" or arr.shape != (p.shape[0], width) or width < 1:
+            raise DemoRuleError("observations", f"trajectory {i} must be numeric with shape ({p.shape[0]}, obs_dim), "
+                                                f"got {arr.dtype} {arr.shape}")
+        _finite("observations", i, arr)
+        out.append(frozen_copy(arr, np.float64))
+    return tuple(out)
+
+
+def _check_actions(value, positions, displacement_dim: bool) -> tuple[np.ndarray, ...]:
+    """Actions of the positions' dimension, or (an environment's, ``displacement_dim`` False) of
+    any width, the same for every trajectory."""
+    arrs = _trajectories("actions", value, "(L_i - 1, d)")
+    if len(arrs) != len(positions):
+        raise DemoRuleError("actions", f"{len(arrs)} trajectories, positions has {len(positions)}")
+    act_dim = positions[0].shape[1]
+    if not displacement_dim:
+        act_dim = arrs[0].shape[1] if arrs[0].ndim == 2 and arrs[0].shape[1] >= 1 else -1
+    out = []
+    for i, (arr, p) in enumerate(zip(arrs, positions)):
+        expected = (p.shape[0] - 1, act_dim)
+        if arr.dtype.kind not in "fiu" or arr.shape != expected:
+            raise DemoRuleError("actions", f"trajectory {i} must be numeric with shape {expected}, "
+                                           f"got {arr.dtype} {arr.shape}")
+        _finite("actions", i, arr)
+        out.append(frozen_copy(arr, np.float64))
+    return tuple(out)
+
+
+def _check_mode_names(value) -> tuple[str, ...]:
+    names = tuple(value)
+    if not names or not all(isinstance(n, str) for n in names):
+        raise DemoRuleError("mode_names", "must be a non-empty sequence of str")
+    return names
+
+
+def _check_modes(value, n: int, names) -> np.ndarray:
+    modes = np.asarray(value)
+    if modes.dtype.kind not in "iu" or modes.ndim != 1:
+        raise DemoRuleError("modes", f"must be a 1-D integer array, got {modes.dtype} {modes.shape}")
+    if len(modes) != n:
+        raise DemoRuleError("modes", f"has {len(modes)} entries, expected one per trajectory ({n})")
+    if modes.size and modes.min() < 0:
+        bad = int(np.flatnonzero(modes < 0)[0])
+        raise DemoRuleError("modes", f"trajectory {bad} has negative label {int(modes[bad])}")
+    if names is not None and modes.size and modes.max() >= len(names):
+        bad = int(np.flatnonzero(modes >= len(names))[0])
+        raise DemoRuleError("modes", f"trajectory {bad} has label {int(modes[bad])}, but mode_names has "
+                                     f"{len(names)} names")
+    return frozen_copy(modes, np.int64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,102 +186,22 @@ class ExpertSet:
     history (then ``actions`` are required); None -> states are position histories."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.positions, np.ndarray) or not isinstance(self.positions, (tuple, list)):
-            raise ValueError("ExpertSet.positions must be a tuple of (L_i, d) arrays")
-        if len(self.positions) == 0:
-            raise ValueError("ExpertSet.positions: needs at least one trajectory")
-        positions = []
-        dim = None
-        for i, p in enumerate(self.positions):
-            arr = np.asarray(p)
-            if arr.dtype.kind not in "fiu":
-                raise ValueError(f"ExpertSet.positions: trajectory {i} is not numeric ({arr.dtype})")
-            if arr.ndim != 2 or arr.shape[1] < 1:
-                raise ValueError(f"ExpertSet.positions: trajectory {i} must be 2-D (L, d), got shape {arr.shape}")
-            if dim is None:
-                dim = arr.shape[1]
-            elif arr.shape[1] != dim:
-                raise ValueError(
-                    f"ExpertSet.positions: trajectory {i} has dimension {arr.shape[1]}, trajectory 0 has {dim}"
-                )
-            if arr.shape[0] < 2:
-                raise ValueError(f"ExpertSet.positions: trajectory {i} has {arr.shape[0]} points, needs at least 2")
-            if not np.all(np.isfinite(arr)):
-                raise ValueError(f"ExpertSet.positions: trajectory {i} has non-finite values")
-            positions.append(frozen_copy(arr, np.float64))
-        object.__setattr__(self, "positions", tuple(positions))
-
+        positions = _check_positions(self.positions)
+        object.__setattr__(self, "positions", positions)
         if self.observations is not None:
-            if isinstance(self.observations, np.ndarray) or not isinstance(self.observations, (tuple, list)):
-                raise ValueError("ExpertSet.observations must be None or a tuple of (L_i, obs_dim) arrays")
-            if len(self.observations) != len(positions):
-                raise ValueError(f"ExpertSet.observations: {len(self.observations)} trajectories, positions has "
-                                 f"{len(positions)}")
             if self.actions is None:
-                raise ValueError("ExpertSet.actions: required when observations are given")
-            observations = []
-            for i, (o, p) in enumerate(zip(self.observations, positions)):
-                arr = np.asarray(o)
-                width = observations[0].shape[1] if observations else (arr.shape[1] if arr.ndim == 2 else -1)
-                if arr.dtype.kind not in "fiu" or arr.shape != (p.shape[0], width) or width < 1:
-                    raise ValueError(f"ExpertSet.observations: trajectory {i} must be numeric with shape "
-                                     f"({p.shape[0]}, obs_dim), got {arr.dtype} {arr.shape}")
-                if not np.all(np.isfinite(arr)):
-                    raise ValueError(f"ExpertSet.observations: trajectory {i} has non-finite values")
-                observations.append(frozen_copy(arr, np.float64))
-            object.__setattr__(self, "observations", tuple(observations))
-
+                raise DemoRuleError("actions", "required when observations are given")
+            object.__setattr__(self, "observations", _check_observations(self.observations, positions))
         if self.actions is not None:
-            if isinstance(self.actions, np.ndarray) or not isinstance(self.actions, (tuple, list)):
-                raise ValueError("ExpertSet.actions must be None or a tuple of (L_i - 1, d) arrays")
-            if len(self.actions) != len(positions):
-                raise ValueError(
-                    f"ExpertSet.actions: {len(self.actions)} trajectories, positions has {len(positions)}"
-                )
-            actions = []
-            act_dim = dim
-            if self.observations is not None:     # actions of an environment: any width, the same for all
-                first = np.asarray(self.actions[0])
-                act_dim = first.shape[1] if first.ndim == 2 and first.shape[1] >= 1 else -1
-            for i, (a, p) in enumerate(zip(self.actions, positions)):
-                arr = np.asarray(a)
-                expected = (p.shape[0] - 1, act_dim)
-                if arr.dtype.kind not in "fiu" or arr.shape != expected:
-                    raise ValueError(
-                        f"ExpertSet.actions: trajectory {i} must be numeric with shape {expected}, "
-                        f"got {arr.dtype} {arr.shape}"
-                    )
-                if not np.all(np.isfinite(arr)):
-                    raise ValueError(f"ExpertSet.actions: trajectory {i} has non-finite values")
-                actions.append(frozen_copy(arr, np.float64))
-            object.__setattr__(self, "actions", tuple(actions))
-
+            object.__setattr__(self, "actions", _check_actions(self.actions, positions, self.observations is None))
         if self.mode_names is not None:
-            names = tuple(self.mode_names)
-            if not names or not all(isinstance(s, str) for s in names):
-                raise ValueError("ExpertSet.mode_names must be a non-empty sequence of str")
-            object.__setattr__(self, "mode_names", names)
-
+            object.__setattr__(self, "mode_names", _check_mode_names(self.mode_names))
         if self.modes is not None:
-            modes = np.asarray(self.modes)
-            if modes.dtype.kind not in "iu" or modes.shape != (len(positions),):
-                raise ValueError(
-                    f"ExpertSet.modes must be an integer array of shape ({len(positions)},), "
-                    f"got {modes.dtype} {modes.shape}"
-                )
-            if modes.size and modes.min() < 0:
-                raise ValueError("ExpertSet.modes must be >= 0")
-            if self.mode_names is not None and modes.size and modes.max() >= len(self.mode_names):
-                raise ValueError(
-                    f"ExpertSet.modes: label {int(modes.max())} has no name "
-                    f"(mode_names has {len(self.mode_names)})"
-                )
-            object.__setattr__(self, "modes", frozen_copy(modes, np.int64))
-
+            object.__setattr__(self, "modes", _check_modes(self.modes, len(positions), self.mode_names))
         if not isinstance(self.env, str) or not self.env:
-            raise ValueError(f"ExpertSet.env must be a non-empty string, got {self.env!r}")
+            raise DemoRuleError("env", f"must be a non-empty string, got {self.env!r}")
         if not isinstance(self.source, str):
-            raise ValueError(f"ExpertSet.source must be a str, got {type(self.source).__name__}")
+            raise DemoRuleError("source", f"must be a str, got {type(self.source).__name__}")
 
     # -- sizes -------------------------------------------------------------------------------
 
@@ -304,16 +326,6 @@ def save_demos(es: ExpertSet, path) -> None:
     atomic_write(path, lambda fh: np.savez(fh, **arrays))
 
 
-def _first_nonfinite(flat: np.ndarray, starts: np.ndarray) -> tuple[int, int] | None:
-    """(trajectory, time step) of the first non-finite row of a concatenated array."""
-    bad_rows = np.flatnonzero(~np.all(np.isfinite(flat), axis=1))
-    if bad_rows.size == 0:
-        return None
-    row = int(bad_rows[0])
-    traj = int(np.searchsorted(starts, row, side="right") - 1)
-    return traj, row - int(starts[traj])
-
-
 MAX_COORDINATE = 1e9
 """Largest accepted |coordinate| in a demonstration file."""
 MAX_DEMO_BYTES = 256 * 2**20
@@ -427,30 +439,16 @@ def load_demos(path, *, min_length: int) -> ExpertSet:
             if acts.shape[0] != expected[0]:
                 raise fail("actions", f"expected shape {expected} (one row per step), got {acts.shape}")
 
-        # -- labels ---------------------------------------------------------------------------
+        # -- labels (their rules are ExpertSet's) ---------------------------------------------
         modes = read("modes")
-        if modes is not None:
-            if modes.ndim != 1 or modes.dtype.kind not in "iu":
-                raise fail("modes", f"must be a 1-D integer array, got {modes.dtype} {modes.shape}")
-            if modes.shape[0] != n_traj:
-                raise fail("modes", f"has {modes.shape[0]} entries, expected one per trajectory ({n_traj})")
-            if modes.size and modes.min() < 0:
-                bad = int(np.flatnonzero(modes < 0)[0])
-                raise fail("modes", f"trajectory {bad} has negative label {int(modes[bad])}")
         names_arr = read("mode_names")
         mode_names = None
         if names_arr is not None:
-            if names_arr.dtype.kind not in "US" or names_arr.ndim != 1 or names_arr.size < 1:
-                raise fail("mode_names", f"must be a non-empty 1-D string array, got {names_arr.dtype} {names_arr.shape}")
+            if names_arr.dtype.kind not in "US" or names_arr.ndim != 1:
+                raise fail("mode_names", f"must be a 1-D string array, got {names_arr.dtype} {names_arr.shape}")
             mode_names = tuple(
                 v.decode("utf-8", "replace") if isinstance(v, bytes) else str(v) for v in names_arr.tolist()
             )
-            if modes is not None and modes.size and int(modes.max()) >= len(mode_names):
-                bad = int(np.flatnonzero(modes >= len(mode_names))[0])
-                raise fail(
-                    "modes",
-                    f"trajectory {bad} has label {int(modes[bad])}, but 'mode_names' has {len(mode_names)} names",
-                )
         env_arr = read("env")
         env = "custom"
         if env_arr is not None:
@@ -461,20 +459,14 @@ def load_demos(path, *, min_length: int) -> ExpertSet:
             if not env or len(env) > 200:
                 raise fail("env", f"must be a non-empty string of at most 200 characters, got {env!r}")
 
-        # -- values ---------------------------------------------------------------------------
-        bad = _first_nonfinite(pos.astype(np.float64), starts)
-        if bad is not None:
-            raise fail("positions", f"trajectory {bad[0]}, time step {bad[1]}: non-finite value (NaN or inf)")
-        big = np.abs(pos) > MAX_COORDINATE
+        # -- values (non-finite ones are ExpertSet's rule) ----------------------------------------
+        p64 = pos.astype(np.float64)
+        big = np.isfinite(p64) & (np.abs(p64) > MAX_COORDINATE)
         if big.any():
             row = int(np.flatnonzero(big.any(axis=1))[0])
             t_i = int(np.searchsorted(starts, row, side="right") - 1)
             raise fail("positions", f"trajectory {t_i}, time step {row - int(starts[t_i])}: |value| > "
                                     f"{MAX_COORDINATE:g} (rescale the data; the networks and scores work in float32)")
-        if acts is not None:
-            bad = _first_nonfinite(acts.astype(np.float64), starts - np.arange(n_traj))
-            if bad is not None:
-                raise fail("actions", f"trajectory {bad[0]}, time step {bad[1]}: non-finite value (NaN or inf)")
         short = np.flatnonzero(lengths < need)
         if short.size:
             k = int(short[0])
@@ -489,13 +481,7 @@ def load_demos(path, *, min_length: int) -> ExpertSet:
             a_starts = starts - np.arange(n_traj)
             traj_act = tuple(acts[s : s + L - 1] for s, L in zip(a_starts, lengths))
         try:
-            return ExpertSet(
-                positions=traj_pos,
-                actions=traj_act,
-                modes=None if modes is None else modes.astype(np.int64),
-                mode_names=mode_names,
-                env=env,
-                source=name,
-            )
-        except ValueError as exc:  # anything the checks above did not phrase already
-            raise fail(None, str(exc)) from None
+            return ExpertSet(positions=traj_pos, actions=traj_act, modes=modes, mode_names=mode_names, env=env,
+                             source=name)
+        except DemoRuleError as exc:          # the set's rules, reported under the file's key
+            raise fail(exc.field, exc.reason) from None

@@ -477,3 +477,16 @@ def test_sampled_expert_codes_for_the_discriminator():
     assert torch.equal(gen.get_state(), before)
     z = EncoderLatent(sampled_expert_codes=True).expert_disc_code(nets, lambda: None, 4000, 2, gen)
     assert abs(float(z.mean()) - 0.5) < 0.02 and abs(float(z.std()) - 0.3) < 0.02
+
+
+def test_no_class_is_over_200_lines_but_the_config():
+    """The house rule: a class that grows past 200 lines is split (the config dataclass, which is
+    one documented field per key, aside)."""
+    long = []
+    for path in list(ROOT.glob("common/*.py")) + list(ROOT.glob("actors/*.py")) + list(ROOT.glob("learner/**/*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef) and node.name != "TrainConfig":
+                size = node.end_lineno - node.lineno + 1
+                if size > 200:
+                    long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({size} lines)")
+    assert long == []
