@@ -206,3 +206,18 @@ def test_recorded_dataset_keeps_the_styles_and_trains_with_demos(tmp_path, capsy
     assert main(["train", "--env", "highway-styles", "--demos", "mmgail/hw-v0", "--iterations", "1",
                  "--out", str(run), "--set", "heldout_fraction=0.34", *TINY]) == 0
     assert 'demos = "mmgail/hw-v0"' in (run / "config.toml").read_text()   # an id stays an id
+
+
+def test_reproduce_runs_the_comparison_models_on_highway_styles(tmp_path):
+    from learner.tools import reproduce as rp
+    sets = list(TINY[5::2]) + ["eval_samples=3", "iterations=1", "bc_iterations=3", "cvae_bc_iterations=2",
+                               "cvae_bc_trajectories=2", "metrics_port=-1"]
+    res = rp.reproduce(env="highway-styles", seeds=1, out=tmp_path / "rep", sets=sets, runtime="inline",
+                       address=None, models=("bc", "cvae-bc", "gail"), log=lambda m: None)
+    for model in ("bc", "cvae-bc", "gail"):
+        s = res["summary"][model]
+        assert 0 <= s["precision"] <= 1 and 0 <= s["success"] <= 1 and s["s_mse_x1e3"] > 0, model
+    assert (tmp_path / "rep" / "tables.md").is_file()
+    ev = json.loads((tmp_path / "rep" / "gail-seed0" / "eval.json").read_text())
+    assert 0 <= ev["crash_rate"] <= 1 and set(ev["mode_coverage"]) == {*highway.STYLE_NAMES, "none"}
+    assert res["summary"]["gail"]["crash_rate"] == pytest.approx(ev["crash_rate"])

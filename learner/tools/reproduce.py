@@ -77,7 +77,7 @@ def summarize(env: str, runs: dict[str, list[dict]]) -> dict:
     summary = {}
     for model, rs in runs.items():
         row = {"seeds": len(rs)}
-        for key in ("precision", "success", "r_mse_x1e3", "s_mse_x1e3", "min_mode_share", "silhouette"):
+        for key in ("precision", "success", "r_mse_x1e3", "s_mse_x1e3", "min_mode_share", "silhouette", "crash_rate"):
             mean, sd, diverged = _mean_sd([x.get(key) for x in rs])
             row[key], row[f"{key}_sd"] = mean, sd
             if diverged:
@@ -130,13 +130,15 @@ def markdown_tables(results: dict) -> str:
                          f"{_paper(s['paper_s_mse_x1e3'])} | {_cell(s, 'min_mode_share', 2)} | "
                          f"{size} | {_paper(s['paper_model_size_mb'])} |")
     if any(summ[m].get("success") is not None for m in summ):     # tasks that step a simulator
+        crash = any(summ[m].get("crash_rate") is not None for m in summ)    # a task that reports crashes
         lines += ["", f"### {env}: prior samples in the environment, mean ± sd over {n} seed(s)", "",
-                  "| Model | precision | success | smallest mode share |", "|---|---|---|---|"]
+                  "| Model | precision | success | smallest mode share |" + (" crash rate |" if crash else ""),
+                  "|---|---|---|---|" + ("---|" if crash else "")]
         for m in MODELS:
             if m in summ:
                 s = summ[m]
                 lines.append(f"| {LABELS[m]} | {_cell(s, 'precision', 2)} | {_cell(s, 'success', 2)} | "
-                             f"{_cell(s, 'min_mode_share', 2)} |")
+                             f"{_cell(s, 'min_mode_share', 2)} |" + (f" {_cell(s, 'crash_rate', 2)} |" if crash else ""))
     return "\n".join(lines) + "\n"
 
 
