@@ -230,27 +230,31 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
             "note": "single process, policy+value PPO only (no discriminator/encoder), reward 0"}
 
 
-def _env_alone_worker(spec, num_envs: int, seconds: float, seed: int, out) -> None:
+def _env_alone_worker(spec, num_envs: int, seconds: float, seed: int, out, actions: str = "random") -> None:
     import numpy as np
     rng = np.random.default_rng(seed)
     env = spec.make_vec_env(num_envs, rng)
     low, high = np.asarray(spec.act_low), np.asarray(spec.act_high)
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        _, done = env.step(rng.uniform(low, high, size=(num_envs, len(low))))
+        a = rng.uniform(low, high, size=(num_envs, len(low))) if actions == "random" else \
+            np.clip(np.zeros((num_envs, len(low))), low, high)
+        _, done = env.step(a)
         if done.any():
             env.reset(mask=done)
         steps += num_envs
     out.put(steps / (time.perf_counter() - t0))
 
 
-def bench_env_alone(cfg: TrainConfig, spec, seconds: float, processes: int) -> dict:
-    """Steps/s of ``spec``'s environment alone (uniform random actions, ``envs_per_actor`` envs a
-    process) in ``processes`` processes at once: what the cores can step with no policy and no learner."""
+def bench_env_alone(cfg: TrainConfig, spec, seconds: float, processes: int, actions: str = "random") -> dict:
+    """Steps/s of ``spec``'s environment alone (``envs_per_actor`` envs a process) in ``processes``
+    processes at once: what the cores can step with no policy and no learner. ``actions``:
+    "random" (uniform in the bounds) or "zeros" (for a task whose random actions end episodes at
+    once, so that resets would dominate: the task module's ``ENV_ALONE_ACTIONS`` says which)."""
     import multiprocessing as mp
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    procs = [ctx.Process(target=_env_alone_worker, args=(spec, cfg.envs_per_actor, seconds, i, q))
+    procs = [ctx.Process(target=_env_alone_worker, args=(spec, cfg.envs_per_actor, seconds, i, q, actions))
              for i in range(processes)]
     for p in procs:
         p.start()
@@ -258,7 +262,7 @@ def bench_env_alone(cfg: TrainConfig, spec, seconds: float, processes: int) -> d
     for p in procs:
         p.join()
     return {"processes": processes, "envs_per_process": cfg.envs_per_actor, "steps_per_s": sum(rates),
-            "per_process": rates}
+            "per_process": rates, "actions": actions}
 
 
 def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path, *,
@@ -336,10 +340,11 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
         result["ppo"] = bench_ppo(cfg, seconds)
     if "e2e" in what:
         result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root, modes=modes, envs=envs)
-        from learner.data.task import load_task
+        from learner.data.task import load_task, task_module
         spec = load_task(cfg, log=lambda m: None).spec
         if getattr(spec, "kind", "") == "gymnasium":     # a simulator: beside it alone on the same cores
-            alone = {n: bench_env_alone(cfg, spec, seconds, n) for n in sorted({1, cfg.ray_num_cpus})}
+            actions = getattr(task_module(cfg.env), "ENV_ALONE_ACTIONS", "random")
+            alone = {n: bench_env_alone(cfg, spec, seconds, n, actions) for n in sorted({1, cfg.ray_num_cpus})}
             result["env_alone"] = alone
             cores = alone[cfg.ray_num_cpus]["steps_per_s"]
             result["e2e"]["share_of_env_alone"] = {k: r["env_steps_per_s"] / cores for k, r in result["e2e"]["runs"].items()}
