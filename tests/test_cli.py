@@ -139,6 +139,40 @@ def test_quick_evaluation_during_training_is_logged(tmp_path):
     assert last["iteration"] == 3 and last["eval/r_mse"] >= 0 and 0 <= last["eval/min_mode_share"] <= 1
 
 
+def test_quick_evaluations_change_no_weight_and_report_their_cost(tmp_path, capsys):
+    """The in-training evaluation reads the networks and draws from its own generator: a run with
+    it ends with the same weights, bit for bit, as one without; the run logs what it cost."""
+    import torch
+    rc, plain = _train(tmp_path, name="plain")
+    assert rc == 0
+    capsys.readouterr()
+    rc, evald = _train(tmp_path, "--set", "eval_every=1", "--set", "eval_quick=3", name="evald")
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "quick evaluations: 3," in out and "% of this session" in out
+    a = torch.load(plain / "checkpoints" / "ckpt_00000003.pt", weights_only=True)["learner"]
+    b = torch.load(evald / "checkpoints" / "ckpt_00000003.pt", weights_only=True)["learner"]
+    fa, fb = _flat(a), _flat(b)          # networks, optimizers, beta, version and every RNG state
+    assert fa.keys() == fb.keys() and len(fa) > 20
+    for k in fa:
+        assert (torch.equal(fa[k], fb[k]) if isinstance(fa[k], torch.Tensor) else fa[k] == fb[k]), k
+    logged = [json.loads(x) for x in (evald / "metrics.jsonl").read_text().splitlines()]
+    assert all(m["eval/seconds"] > 0 for m in logged)
+
+
+def _flat(tree, prefix=""):
+    if isinstance(tree, dict):
+        items = tree.items()
+    elif isinstance(tree, (list, tuple)):
+        items = enumerate(tree)
+    else:
+        return {prefix: tree}              # a tensor or a plain value
+    out = {}
+    for k, v in items:
+        out.update(_flat(v, f"{prefix}.{k}"))
+    return out
+
+
 def _snapshot(d):
     return {p.relative_to(d): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
 

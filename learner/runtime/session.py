@@ -88,6 +88,8 @@ class TrainingSession:
     _events: object = field(default=None, repr=False)
     _bars_met: int = field(default=0, repr=False)
     _t_start: float = field(default_factory=time.perf_counter, repr=False)
+    _eval_seconds: float = field(default=0.0, repr=False)
+    _evaluations: int = field(default=0, repr=False)
 
     @classmethod
     def open(cls, cfg: TrainConfig, run_dir: str | Path, *, resume: bool, runtime: str,
@@ -197,6 +199,7 @@ class TrainingSession:
         cfg = self.cfg
         if not cfg.eval_every or it % cfg.eval_every:
             return
+        t0 = time.perf_counter()
         nets, weights = self.state.nets, "current"
         if self.state.average is not None:     # evaluate what eval and generate will use
             nets, weights = copy.deepcopy(nets), "average"
@@ -217,8 +220,13 @@ class TrainingSession:
         metrics["eval/precision"] = res["precision"]
         if res.get("aggregate_posterior") is not None:
             metrics["eval/posterior_mmd2"] = res["aggregate_posterior"]["mmd2"]
+        seconds = time.perf_counter() - t0
+        metrics["eval/seconds"] = seconds
+        self._eval_seconds += seconds
+        self._evaluations += 1
         r = "n/a (no encoder)" if res["r_mse"] is None else f"{res['r_mse']:.3e}"
-        self.log(f"eval at iteration {it}: r_mse {r}  s_mse {res['s_mse']:.3e}  precision {res['precision']:.3f}")
+        self.log(f"eval at iteration {it}: r_mse {r}  s_mse {res['s_mse']:.3e}  precision {res['precision']:.3f}"
+                 f"  ({seconds:.1f} s)")
 
     def checkpoint(self, iteration: int) -> Path:
         bad = [n for n, t in self.state.nets.state_dict().items() if t.is_floating_point() and not torch.isfinite(t).all()]
@@ -233,8 +241,20 @@ class TrainingSession:
         }, keep=self.cfg.keep_checkpoints)
         return self.last_checkpoint
 
+    def eval_cost(self) -> str | None:
+        """What the quick evaluations cost this session, in words (None if there were none)."""
+        if not self._evaluations:
+            return None
+        wall = time.perf_counter() - self._t_start
+        return (f"quick evaluations: {self._evaluations}, {self._eval_seconds:.1f} s, "
+                f"{100 * self._eval_seconds / max(wall, 1e-9):.1f} % of this session's {wall:.0f} s")
+
     def finish(self, done: int) -> None:
-        """Checkpoint the last finished iteration unless that is already saved, then close."""
+        """Checkpoint the last finished iteration unless that is already saved, log what the
+        quick evaluations cost, then close."""
+        cost = self.eval_cost()
+        if cost is not None:
+            self.log(cost)
         saved = self.last_checkpoint is not None and self.last_checkpoint.name == checkpoint_name(done)
         try:
             if done > self.start_iteration and not saved:
