@@ -63,12 +63,14 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "traffic it buys nothing (precision >= 0.99 and every mode >= 25 % either way) and costs R-MSE: "
                   "0.0060-0.0069 with it, 0.0050-0.0051 without on the same 3 seeds (0.0049-0.0051 over six; "
                   "x1e-3; docs/results_traffic_quality.json)."),
-    TaskEntry(name="motion", module="motion", summary="walk and run on a learned pose manifold"),
+    TaskEntry(name="motion", module="motion", summary="walk and run on a learned pose manifold",
+              defaults=(("eval_every", 0),),
+              why="The quick evaluation's cost on motion is not measured yet."),
     TaskEntry(name="maze3", module="maze3",
               summary="PointMaze (MuJoCo) with three corridors from start to goal; a waypoint expert per corridor",
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 60),
                         ("eval_samples", 120), ("window_weighting", "trajectories"), ("prior_episodes", 0.25),
-                        ("bootstrap_terminations", True)),
+                        ("bootstrap_terminations", True), ("eval_every", 0)),
               why="The corrective term moves position histories; a Gymnasium observation is not one. The "
                   "middle route's demonstrations are half as long as the others, so with windows drawn alike "
                   "it had ~20 % of the windows and 19-23 % of the prior samples (seed 0; 31 % with "
@@ -78,20 +80,23 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "failing samples came within 0.45-0.56 of the goal, stayed near it for 30-80 steps and left "
                   "(seed 1); bootstrapping terminations takes that cost of ending away. "
                   "100 episodes a route record in ~10 s; 60 held-out episodes and 120 prior samples evaluate "
-                  "in under a minute."),
+                  "in under a minute. A quick evaluation rolls out ~190 episodes in the simulator (19-23 s "
+                  "beside another run, against 0.22 s an iteration): off by default."),
     TaskEntry(name="highway-styles", module="highway_styles",
               summary="three driving styles (aggressive, polite, cautious) in highway-env traffic; IDM + MOBIL "
                       "experts",
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 90),
-                        ("eval_samples", 120)),
+                        ("eval_samples", 120), ("eval_every", 0)),
               why="The corrective term moves position histories; a Gymnasium observation is not one. 100 "
                   "episodes a style record in ~11 s; 30 held-out episodes a style give the 5th-95th percentile "
-                  "ranges of the precision rule."),
+                  "ranges of the precision rule. A quick evaluation steps the simulator: off by default, as on "
+                  "maze3."),
     TaskEntry(name="gym", module="gym", match="prefix",
               summary="any Gymnasium environment with a Box action, demonstrations from --demos (gym alone: the "
                       "environment the dataset records)",
-              defaults=(("corrective_coef", 0.0),),
-              why="The corrective term moves position histories; a Gymnasium observation is not one."),
+              defaults=(("corrective_coef", 0.0), ("eval_every", 0)),
+              why="The corrective term moves position histories; a Gymnasium observation is not one. A quick "
+                  "evaluation steps the simulator: off by default, as on maze3."),
     TaskEntry(name="npz", module="npz", match="suffix",
               summary="a user's demonstration file: point trajectories in a box derived from the data"),
 )}

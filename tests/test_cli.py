@@ -345,3 +345,17 @@ def test_until_stops_once_the_bars_hold_twice(tmp_path, capsys):
     rc, out2 = _train(tmp_path, "--env", "circle", "--until", "s_mse=1e-12", "--set", "eval_every=1",
                       "--set", "eval_quick=4", name="run2")
     assert rc == 0 and len((out2 / "metrics.jsonl").read_text().splitlines()) == 3
+
+
+def test_the_quality_curve_figure_comes_from_the_in_training_evaluations(tmp_path, capsys):
+    rc, out = _train(tmp_path, "--set", "eval_every=1", "--set", "eval_quick=3")
+    assert rc == 0
+    from learner.eval.evaluate import quality_curve
+    rows = quality_curve(out)
+    assert [r["iteration"] for r in rows] == [1, 2, 3] and all(0 <= r["precision"] <= 1 for r in rows)
+    capsys.readouterr()
+    assert main(["eval", str(out), "--samples", "3", "--trajectories", "3"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert "fig_quality_curve.png" in res["figures"] and (out / "fig_quality_curve.png").stat().st_size > 1000
+    rc, plain = _train(tmp_path, "--set", "eval_every=0", name="plain")
+    assert quality_curve(plain) == []

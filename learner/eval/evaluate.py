@@ -17,6 +17,7 @@ its first point; one that stops early is padded with its last point.
 from __future__ import annotations
 
 import dataclasses
+import json
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -196,10 +197,42 @@ def _window_choice(arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Genera
 
 def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: int | None = None,
                  seed: int = 0, figures_dir: Path | None = None, log=print) -> dict:
+    """``mmgail eval`` of a run (see the module docstring); with ``figures_dir`` also the quality
+    curve of the run's in-training evaluations where it has any."""
     if run.task.gym is not None:
         from learner.eval.gym_eval import evaluate_gym
-        return evaluate_gym(run, trajectories=trajectories, samples=samples, seed=seed, figures_dir=figures_dir,
-                            log=log)
+        result = evaluate_gym(run, trajectories=trajectories, samples=samples, seed=seed, figures_dir=figures_dir,
+                              log=log)
+    else:
+        result = _evaluate_points(run, trajectories=trajectories, samples=samples, seed=seed, figures_dir=figures_dir,
+                                  log=log)
+    if figures_dir is not None:
+        curve = quality_curve(run.run_dir)
+        if curve:
+            p = Path(figures_dir) / "fig_quality_curve.png"
+            figures.plot_quality_curve(p, curve, f"{run.cfg.env}: in-training evaluations")
+            result.setdefault("figures", []).append(_rel(p, run.run_dir))
+    return result
+
+
+def quality_curve(run_dir: Path) -> list[dict]:
+    """The in-training evaluations (``eval/*``) of a run's ``metrics.jsonl``, with their iteration."""
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        try:
+            m = json.loads(line)
+        except ValueError:
+            continue            # a torn last line
+        if isinstance(m, dict) and "eval/s_mse" in m:
+            rows.append({"iteration": m.get("iteration"), **{k[5:]: v for k, v in m.items() if k.startswith("eval/")}})
+    return rows
+
+
+def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int | None, seed: int,
+                     figures_dir: Path | None, log) -> dict:
     cfg, task, nets, spec = run.cfg, run.task, run.nets, run.task.spec
     rng = np.random.default_rng([seed, 2024])
     n_gt = min(trajectories or cfg.eval_trajectories, task.heldout.num_trajectories)

@@ -433,3 +433,26 @@ def plot_paths(path, paths: Sequence[np.ndarray], labels, mode_names, background
                 handles.append(Line2D([], [], color="0.4", lw=1.6, label=f"none ({int(np.sum(labels < 0))})"))
             ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.8)
         ax.set_title(title, fontsize=9)
+
+
+def plot_quality_curve(path, rows: Sequence[dict], title: str) -> None:
+    """The in-training evaluations over iterations: precision and the smallest mode's share (left
+    axis, 0-1), S-MSE and R-MSE (right axis, log scale), each where the rows have it."""
+    its = np.array([r["iteration"] for r in rows], dtype=np.float64)
+    with new_figure(path, figsize=(7, 4)) as (fig, ax):
+        right = ax.twinx()
+        for key, axis, style in (("precision", ax, "-"), ("min_mode_share", ax, "--"),
+                                 ("s_mse", right, ":"), ("r_mse", right, "-.")):
+            v = np.array([r.get(key, np.nan) for r in rows], dtype=np.float64)
+            if np.any(np.isfinite(v)):
+                axis.plot(its, v, style, marker=".", label=key)
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel("iteration")
+        ax.set_ylabel("share")
+        right.set_ylabel("MSE")
+        if any(np.isfinite(r.get("s_mse", np.nan)) and r.get("s_mse", 0) > 0 for r in rows):
+            right.set_yscale("log")
+        handles = ax.get_legend_handles_labels()[0] + right.get_legend_handles_labels()[0]
+        ax.legend(handles=handles, fontsize=7, loc="center right")
+        ax.set_title(title, fontsize=9)
+        ax.grid(True, alpha=0.25)
