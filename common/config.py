@@ -300,8 +300,8 @@ class TrainConfig:
     eval_every: int = _f(250, "Quick evaluation (precision, mode shares, S-MSE, R-MSE on eval_quick held-out "
                          "trajectories x eval_quick samples) every this many iterations during training: "
                          "metrics.jsonl, TensorBoard, Prometheus, and eval's fig_quality_curve.png; 0 = off. "
-                         "On circle one takes ~1 s against ~0.4 s an iteration (beside another run), ~1 % of a "
-                         "run; the run's last line says what they cost.",
+                         "On circle one took ~1 s beside two trainings, where an iteration takes 0.2-0.4 s: about 1 % "
+                         "of a run at 250 (not yet timed inside one run); each run's last line says what they cost.",
                          lo=0, area="evaluation")
     until: str = _f("", "Stop early once the quick evaluation (eval_every) meets every bar twice in a row: "
                     "comma-separated METRIC=VALUE, METRIC one of precision, min_mode_share, silhouette (at least "
