@@ -412,3 +412,25 @@ def test_kmeans_and_clusters_find_three_groups():
     c = cluster_trajectories(trajs)
     assert c["k"] == 3 and c["silhouette"] > 0.8
     assert [len(set(c["labels"][i * 8:(i + 1) * 8])) for i in range(3)] == [1, 1, 1]
+
+
+def test_departures_and_the_runaway_report_against_hand_values():
+    from learner.eval.scores import departures, runaway_report
+    ref = np.zeros((5, 2))
+    on = np.zeros((5, 2))
+    off = np.zeros((5, 2))
+    off[3:, 0] = 0.2                     # leaves at step 3: squared error (0.04 + 0) / 2 = 0.02
+    short = np.array([[0.0, 0.0], [0.0, 0.1]])   # padded with its last point: error 0.005 from step 1
+    first, errors = departures([on, off, short], [ref], np.zeros(3, dtype=int), 0.01)
+    assert first.tolist() == [-1, 3, -1]
+    np.testing.assert_allclose(errors[1], [0, 0, 0, 0.02, 0.02])
+    np.testing.assert_allclose(errors[2], [0, 0.005, 0.005, 0.005, 0.005])
+    mse = np.array([0.0, 0.008, 0.004])
+    rep = runaway_report([on, off, short], [ref], np.zeros(3, dtype=int), mse, 0.006,
+                         np.array([[0.1, 0.0], [3.0, 4.0], [0.0, 1.0]]))
+    assert rep["imprecise"] == 1 and rep["samples"] == 3
+    assert rep["departure_fraction_quartiles"] == [0.75, 0.75, 0.75]        # step 3 of 4
+    assert rep["z_norm_quartiles_imprecise"] == [5.0, 5.0, 5.0]
+    assert rep["z_norm_quartiles_precise"] == [0.325, 0.55, 0.775]          # |z| 0.1 and 1.0
+    assert rep["early_error_quartiles"][1] == pytest.approx(0.0)               # steps 0-1: on the path
+    assert rep["late_error_quartiles"][1] == pytest.approx((0 + 0.02 + 0.02) / 3 / 0.006, abs=1e-4)

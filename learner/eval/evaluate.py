@@ -310,6 +310,8 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
     nearest, nearest_mse = scores.nearest_reference(cover_samples, gts)
     result["precision"] = float(np.mean(nearest_mse < cfg.eval_precision_mse))
     result["precision_mse"] = cfg.eval_precision_mse
+    result["runaway"] = scores.runaway_report(cover_samples, gts, nearest, nearest_mse, cfg.eval_precision_mse,
+                                              z_prior[:len(cover_samples)])
     result["aggregate_posterior"] = (None if codes is None else
                                      aggregate_posterior(codes[0], codes[1], np.random.default_rng([seed, 2025])))
     if held.modes is not None:

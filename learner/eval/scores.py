@@ -606,3 +606,49 @@ def cluster_trajectories(trajs: Sequence[np.ndarray], *, k_max: int = 8, points:
     if best is None:
         return {"labels": np.zeros(n, dtype=np.int64), "k": 1, "silhouette": None}
     return {"labels": best[0], "k": best[1], "silhouette": float(best[2])}
+
+
+def departures(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], nearest: np.ndarray,
+               threshold: float) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Where each sample leaves its nearest reference: the first time step at which the squared
+    error (mean over the dimensions) to ``refs[nearest[i]]``, time-aligned to the reference's
+    length, exceeds ``threshold`` (-1 if it never does), and the per-step errors themselves."""
+    ref_list = as_trajectory_list(refs, "refs")
+    sample_list = as_trajectory_list(samples, "samples", ref_list[0].shape[1])
+    nearest = np.asarray(nearest, dtype=np.int64)
+    if nearest.shape != (len(sample_list),):
+        raise ValueError(f"nearest must have one index per sample ({len(sample_list)}), got shape {nearest.shape}")
+    first = np.full(len(sample_list), -1, dtype=np.int64)
+    errors = []
+    for i, (s, j) in enumerate(zip(sample_list, nearest)):
+        r = ref_list[int(j)]
+        e = np.mean((align(s, len(r)) - r) ** 2, axis=1)
+        over = np.flatnonzero(e > threshold)
+        if over.size:
+            first[i] = int(over[0])
+        errors.append(e)
+    return first, errors
+
+
+def runaway_report(samples: Sequence[np.ndarray], refs: Sequence[np.ndarray], nearest: np.ndarray,
+                   nearest_mse: np.ndarray, threshold: float, z: np.ndarray) -> dict:
+    """How the imprecise samples (MSE to the nearest reference >= ``threshold``) go wrong, for the
+    question "where do bad samples leave the path": the share of the path travelled when each
+    first leaves it (quartiles), whether the error grows (its mean over the first and the last
+    half of the path, in units of ``threshold``) and whether they come from the prior's tails
+    (|z| quartiles, beside the precise samples')."""
+    nearest_mse = np.asarray(nearest_mse, dtype=np.float64)
+    bad = nearest_mse >= threshold
+    first, errors = departures(samples, refs, nearest, threshold)
+    lengths = np.array([len(e) for e in errors])
+    znorm = np.linalg.norm(np.asarray(z, dtype=np.float64), axis=1)
+
+    def q(v):
+        return [round(float(x), 4) for x in np.quantile(v, [0.25, 0.5, 0.75])] if len(v) else None
+    early = np.array([e[: max(1, len(e) // 2)].mean() for e in errors]) / threshold
+    late = np.array([e[len(e) // 2:].mean() for e in errors]) / threshold
+    return {"imprecise": int(bad.sum()), "samples": int(len(bad)),
+            "departure_fraction_quartiles": q(first[bad] / np.maximum(lengths[bad] - 1, 1)),
+            "early_error_quartiles": q(early[bad]), "late_error_quartiles": q(late[bad]),
+            "z_norm_quartiles_imprecise": q(znorm[bad]), "z_norm_quartiles_precise": q(znorm[~bad]),
+            "mse_quartiles_imprecise": q(nearest_mse[bad])}
