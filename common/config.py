@@ -242,6 +242,11 @@ class TrainConfig:
     disc_lr: float = _f(4e-4, "Adam step size of the discriminator (the paper: 1e-4, as the policy; at 4e-4 prior "
                         "samples reproduce the demonstrations more often: the README's quality results).",
                         lo=0, lo_open=True, hi=1, area="algorithm")
+    disc_grad_penalty: float = _f(0.0, "Weight of a zero-centred gradient penalty on the discriminator: the mean "
+                                  "squared norm of the logit's gradient with respect to its normalized input "
+                                  "[obs, action, code], at random points between an expert and a policy row. It "
+                                  "bounds how sharply D can separate them, so the reward changes smoothly off the "
+                                  "demonstrations; 0 = off.", lo=0, hi=1e6, area="algorithm")
     disc_epochs: int = _f(1, "Discriminator passes over each policy batch.", lo=1, hi=10000, area="algorithm")
     disc_minibatch: int = _f(128, "Discriminator minibatch (policy samples; as many expert samples).",
                              lo=1, hi=10000000, area="algorithm")

@@ -55,6 +55,41 @@ def test_update_moves_discriminator_towards_expert_vs_policy():
         assert np.isfinite(last[k]), k
 
 
+def test_gradient_penalty_smooths_the_discriminator_and_is_off_by_default():
+    """With disc_grad_penalty the discriminator's logit changes more slowly with its input after
+    the same updates on the same rollouts; at 0 no extra random number is drawn (the penalty's
+    mixing weights are drawn only when it is on)."""
+    from actors.worker import RolloutWorker
+    es = generate_experts("circle", per_mode=16, seed=4)
+    arrays = build_expert_arrays(es, window=TrainConfig().window, history=5)
+
+    def trained(coef):
+        cfg = TrainConfig(demos_per_mode=16, actors=2, envs_per_actor=2, horizon=32, minibatch=32,
+                          disc_lr=3e-3, disc_minibatch=32, seed=1, disc_grad_penalty=coef)
+        learner = Learner(cfg, circle_spec(), arrays)
+        w = RolloutWorker(spec=circle_spec(), expert=arrays, num_envs=4, latent_dim=2, actor_index=0, seed=1)
+        w.set_weights(learner.actor_weights(), learner.version)
+        rollouts = w.rollout_split(32, 2)
+        for _ in range(12):
+            st = learner.update(rollouts)
+        return learner, st
+
+    def input_gradient(learner):
+        disc = learner.nets.disc
+        es_, ea, _ = learner.sampler.expert_steps(256)
+        x = disc._features(torch.from_numpy(es_), torch.from_numpy(ea), torch.zeros(256, 2)).requires_grad_(True)
+        g, = torch.autograd.grad(disc.logits_from_features(x, sample=False)[0].sum(), x)
+        return float(g.pow(2).sum(-1).mean())
+
+    plain, st0 = trained(0.0)
+    smooth, st1 = trained(10.0)
+    assert "disc/grad_penalty" not in st0 and np.isfinite(st1["disc/grad_penalty"])
+    assert input_gradient(smooth) < 0.5 * input_gradient(plain)
+    # off: the generator's state after the updates is as if the option did not exist
+    again, _ = trained(0.0)
+    assert torch.equal(plain.gen.get_state(), again.gen.get_state())
+
+
 def _posterior_mmd(learner, arrays, rng):
     from common.gaussian import mmd2
     idx = rng.integers(0, arrays.num_windows, size=400)

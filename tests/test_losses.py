@@ -14,6 +14,7 @@ from learner.algo.losses import (
     discriminator_bce,
     gae,
     gaussian_kl_standard,
+    gradient_penalty,
     ppo_clip_loss,
     reward_from_logits,
     value_loss,
@@ -340,6 +341,22 @@ def test_vail_loss_hand_and_gradient():
     vail_loss(bce, kl, 0.1, 0.5).backward()
     close(kl.grad, 0.1)
     close(bce.grad, 1.0)
+
+
+def test_gradient_penalty_hand_values_and_weight_gradient():
+    # a linear logit w . x has gradient w everywhere: penalty = |w|^2 = 3^2 + 4^2 = 25
+    w = t([3.0, 4.0]).requires_grad_(True)
+    fe, fp = t([[1.0, 2.0], [0.0, 1.0]]), t([[-1.0, 0.0], [5.0, 5.0]])
+    mix = t([[0.25], [1.0]])
+    pen = gradient_penalty(lambda x: x @ w, fe, fp, mix)
+    close(pen, 25.0)
+    pen.backward()                      # d|w|^2 / dw = 2 w, through the double backward
+    close(w.grad, [6.0, 8.0])
+    # logit = sum x^2 has gradient 2x; the points are 0.25 * (1, 2) + 0.75 * (-1, 0) = (-0.5, 0.5)
+    # and (0, 1): |2x|^2 = 4 * 0.5 = 2 and 4 * 1 = 4, mean 3
+    close(gradient_penalty(lambda x: (x * x).sum(-1), fe, fp, mix), 3.0)
+    # the inputs themselves get no gradient (they are data)
+    assert not fe.requires_grad and not fp.requires_grad
 
 
 def test_vail_beta_update_hand_and_clip():

@@ -126,7 +126,10 @@ class AdversarialTrainer:
     def use_fused_steps(self, log=None) -> None:
         """Compile the joint and discriminator steps (on first use; same losses, faster)."""
         self._minibatch_loss = Fused(self.joint.minibatch_loss, "joint step", log=log)
-        self._disc_loss = Fused(self.disc_loss, "discriminator step", log=log)
+        if self.state.cfg.disc_grad_penalty > 0:
+            (log or print)("the discriminator step stays uncompiled: its gradient penalty needs a double backward")
+        else:
+            self._disc_loss = Fused(self.disc_loss, "discriminator step", log=log)
 
     def _timed(self, phase: str, fn, *args):
         if self.timer is None:
@@ -140,16 +143,24 @@ class AdversarialTrainer:
     def disc_loss(self, expert: dict[str, torch.Tensor], policy: dict[str, torch.Tensor], beta: torch.Tensor
                   ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
         """The discriminator's loss on one minibatch of expert and policy (s, a | code) with their
-        bottleneck noise drawn beforehand. Returns (loss, mean bottleneck KL, stats)."""
+        bottleneck noise drawn beforehand (and, with ``disc_grad_penalty``, the mixing weights
+        ``policy["mix"]``). Returns (loss, mean bottleneck KL, stats)."""
         disc = self.state.nets.disc
-        le, kl_e = disc.logits_expert_is_high(expert["obs"], expert["actions"], expert["z"], sample=True,
-                                              noise=expert["noise"])
-        lp, kl_p = disc.logits_expert_is_high(policy["obs"], policy["actions"], policy["z"], sample=True,
-                                              noise=policy["noise"])
+        fe = disc._features(expert["obs"], expert["actions"], expert["z"])
+        fp = disc._features(policy["obs"], policy["actions"], policy["z"])
+        le, kl_e = disc.logits_from_features(fe, sample=True, noise=expert["noise"])
+        lp, kl_p = disc.logits_from_features(fp, sample=True, noise=policy["noise"])
         bce, st = losses.discriminator_bce(le, lp)
         d_loss, kl_mean = self.state.disc_objective.loss(bce, kl_e, kl_p, beta)
-        return d_loss, kl_mean, {"disc/loss": bce.detach(), "disc/acc_expert": st["acc_expert"],
-                                 "disc/acc_policy": st["acc_policy"], "disc/vail_kl": kl_mean.detach()}
+        stats = {"disc/loss": bce.detach(), "disc/acc_expert": st["acc_expert"],
+                 "disc/acc_policy": st["acc_policy"], "disc/vail_kl": kl_mean.detach()}
+        coef = self.state.cfg.disc_grad_penalty
+        if coef > 0:
+            penalty = losses.gradient_penalty(
+                lambda x: disc.logits_from_features(x, sample=False)[0], fe.detach(), fp.detach(), policy["mix"])
+            d_loss = d_loss + coef * penalty
+            stats["disc/grad_penalty"] = penalty.detach()
+        return d_loss, kl_mean, stats
 
     def _anneal_step_sizes(self) -> float:
         """With ``lr_anneal``, every Adam step size of the update is its configured value times
@@ -232,6 +243,7 @@ class AdversarialTrainer:
             ez = self.joint.latent.expert_disc_code(nets, lambda: self.state.windows(ewin), total, cfg.latent_dim,
                                                     self.state.gen)
         noise = torch.randn((2, total, cfg.vail_dim), generator=self.state.gen)
+        mix = torch.rand((total, 1), generator=self.state.gen) if cfg.disc_grad_penalty > 0 else None
         es, ea = torch.from_numpy(es), torch.from_numpy(ea)
         stats, start = [], 0
         for mb in mbs:
@@ -239,7 +251,8 @@ class AdversarialTrainer:
             start += len(mb)
             d_loss, kl_mean, st = self._disc_loss(
                 {"obs": es[e], "actions": ea[e], "z": ez[e], "noise": noise[0, e]},
-                {"obs": b.obs[mb], "actions": b.eff_actions[mb], "z": dz[mb], "noise": noise[1, e]}, obj.beta)
+                {"obs": b.obs[mb], "actions": b.eff_actions[mb], "z": dz[mb], "noise": noise[1, e],
+                 **({} if mix is None else {"mix": mix[e]})}, obj.beta)
             if _clip_step(self.state.optimizers["d"], list(nets.disc.parameters()), d_loss, _max_norm(cfg)) is None:
                 self.state.skipped_steps += 1
                 continue

@@ -95,6 +95,16 @@ def discriminator_bce(logits_expert: torch.Tensor, logits_policy: torch.Tensor
     return 0.5 * (le + lp), stats
 
 
+def gradient_penalty(logits_of, features_expert: torch.Tensor, features_policy: torch.Tensor,
+                     mix: torch.Tensor) -> torch.Tensor:
+    """Zero-centred gradient penalty: mean over rows of ||d logit / d x||^2 at
+    x = mix * expert + (1 - mix) * policy (``mix`` (B, 1) in [0, 1]); ``logits_of`` maps (B, F)
+    inputs to (B,) logits. Differentiable in the discriminator's weights (a double backward)."""
+    x = (mix * features_expert + (1.0 - mix) * features_policy).requires_grad_(True)
+    grad, = torch.autograd.grad(logits_of(x).sum(), x, create_graph=True)
+    return grad.pow(2).sum(dim=-1).mean()
+
+
 def vail_loss(bce: torch.Tensor, kl_mean: torch.Tensor, beta: float, info_constraint: float) -> torch.Tensor:
     """VAIL discriminator objective: BCE + beta * (mean KL - I_c)."""
     return bce + beta * (kl_mean - info_constraint)

@@ -132,7 +132,14 @@ class Discriminator(nn.Module):
                               generator: torch.Generator | None = None, noise: torch.Tensor | None = None):
         """Returns (logits, kl) where kl is KL(E(u|s,a,z) || N(0,I)) per sample (zeros for gail).
         With ``sample``, u = mu + sigma * noise, the noise given or drawn from ``generator``."""
-        h = self.body(self._features(obs, actions, z))
+        return self.logits_from_features(self._features(obs, actions, z), sample=sample, generator=generator,
+                                         noise=noise)
+
+    def logits_from_features(self, features: torch.Tensor, *, sample: bool,
+                             generator: torch.Generator | None = None, noise: torch.Tensor | None = None):
+        """:meth:`logits_expert_is_high` from the normalized input row [obs, action, z] (what the
+        gradient penalty differentiates against)."""
+        h = self.body(features)
         if self.head is None:
             return h.squeeze(-1), torch.zeros(h.shape[0], device=h.device)
         mu, logvar = h.chunk(2, dim=-1)
