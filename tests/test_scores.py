@@ -434,3 +434,41 @@ def test_departures_and_the_runaway_report_against_hand_values():
     assert rep["z_norm_quartiles_precise"] == [0.325, 0.55, 0.775]          # |z| 0.1 and 1.0
     assert rep["early_error_quartiles"][1] == pytest.approx(0.0)               # steps 0-1: on the path
     assert rep["late_error_quartiles"][1] == pytest.approx((0 + 0.02 + 0.02) / 3 / 0.006, abs=1e-4)
+
+
+def test_reference_scores_and_heldout_self_precision_against_naive_loops():
+    from common.demos import ExpertSet
+    from learner.eval.reference import heldout_self_precision, score_reference
+    rng = np.random.default_rng(5)
+    held = ExpertSet(positions=tuple(rng.normal(size=(n, 2)).cumsum(0) * 0.1 for n in (6, 9, 7)), actions=None,
+                     modes=np.array([0, 1, 1]), mode_names=("a", "b"), env="custom", source="held")
+    ref = ExpertSet(positions=tuple(rng.normal(size=(n, 2)).cumsum(0) * 0.1 for n in (8, 5, 10, 4)), actions=None,
+                    modes=None, mode_names=None, env="custom", source="ref")
+    low, high = np.array([-1.0, -1.0]), np.array([1.0, 3.0])
+    gts = [(p - low) / (high - low) for p in held.positions]
+    got = score_reference(ref, held, gts, low, high, samples=3, threshold=2e-3, source="x")
+
+    def fit(q, length):               # cut, or pad with the last point
+        return q[:length] if len(q) >= length else np.vstack([q, np.repeat(q[-1:], length - len(q), 0)])
+
+    def moved(r, start, length):      # translated to the start, normalized, fitted to the length
+        return fit((np.asarray(r) - r[0] + start - low) / (high - low), length)
+    s = [min(np.mean((g - moved(r, h[0], len(g))) ** 2) for r in ref.positions[:3])
+         for g, h in zip(gts, held.positions)]
+    assert got["s_mse_x1e3"] == pytest.approx(1e3 * np.mean(s), rel=1e-12)
+    near = []
+    for i in range(3):
+        cand = moved(ref.positions[i], held.positions[i][0], len(gts[i]))
+        errs = [np.mean((g - fit(cand, len(g))) ** 2) for g in gts]
+        near.append((int(np.argmin(errs)), min(errs)))
+    assert got["precision"] == pytest.approx(np.mean([e < 2e-3 for _, e in near]))
+    shares = np.bincount([held.modes[j] for j, _ in near], minlength=2) / 3
+    assert got["mode_coverage"] == {"a": shares[0], "b": shares[1]}
+    # the held-out set scored against itself: every trajectory, translated to its own start, is exact
+    same = score_reference(held, held, gts, low, high, samples=3, threshold=1e-12, source="x")
+    assert same["s_mse_x1e3"] == pytest.approx(0.0, abs=1e-20) and same["precision"] == 1.0
+    # held-out self precision by hand: [0, 0], [0, 0.1] and [1, 1] (1-D, two points each)
+    g3 = [np.array([[0.0], [0.0]]), np.array([[0.0], [0.1]]), np.array([[1.0], [1.0]])]
+    # nearest others: 0 -> 1: (0 + 0.01) / 2 = 0.005; 1 -> 0: 0.005; 2 -> 1: (1 + 0.81) / 2 = 0.905
+    hs = heldout_self_precision(g3, threshold=0.01)
+    assert hs["share"] == pytest.approx(2 / 3) and hs["median_mse"] == pytest.approx(0.005)

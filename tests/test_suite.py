@@ -55,3 +55,32 @@ def test_demos_writes_a_suite_file_that_trains(tmp_path, capsys):
     assert info["trajectories"] == 16 and info["dim"] == 2 and set(info["per_mode"].values()) == {4}
     assert main(["train", "--env", str(out), "--out", str(tmp_path / "run"), "--iterations", "1", *TINY]) == 0
     assert main(["demos", "--suite", "nope", "--out", str(out)]) == 2
+
+
+def test_eval_scores_a_fresh_draw_of_the_generator_as_the_noise_floor(tmp_path, capsys):
+    """``eval --reference``: the generator's own fresh draws, scored as the run's samples are;
+    a file of the wrong dimension or too few trajectories ends in one line before the work."""
+    from learner.tools.cli import main
+    from tests.test_cli import TINY
+    data, fresh, small = tmp_path / "lanes.npz", tmp_path / "fresh.npz", tmp_path / "small.npz"
+    assert main(["demos", "--suite", "lanes", "--per-mode", "6", "--out", str(data)]) == 0
+    assert main(["demos", "--suite", "lanes", "--per-mode", "3", "--seed", "7", "--out", str(fresh)]) == 0
+    assert main(["demos", "--suite", "helices", "--per-mode", "6", "--out", str(small)]) == 0
+    run = tmp_path / "run"
+    assert main(["train", "--env", str(data), "--out", str(run), "--iterations", "1", *TINY,
+                 "--set", "heldout_fraction=0.25"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--samples", "8", "--no-figures", "--reference", str(fresh)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    ref = res["reference"]
+    assert ref["samples"] == 8 and set(ref["mode_coverage"]) == set(suite.FAMILIES["lanes"][1])
+    # the true generator is far more precise than a 1-iteration policy
+    assert ref["precision"] > res["precision"] and ref["s_mse_x1e3"] < 0.5 * res["s_mse_x1e3"]
+    own = res["heldout_self_precision"]
+    assert 0.0 <= own["share"] <= 1.0 and own["median_mse"] > 0.0
+    before = (run / "eval.json").read_bytes()
+    for bad, what in ((small, "3 dimensions"), (fresh, "fewer than the 64 samples")):
+        assert main(["eval", str(run), "--samples", "64", "--reference", str(bad)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and what in err[0], err
+    assert (run / "eval.json").read_bytes() == before

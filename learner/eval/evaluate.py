@@ -12,6 +12,9 @@ its first point; one that stops early is padded with its last point.
 - mode coverage: prior sample j, rolled out from held-out trajectory j's start, takes the mode
   of the nearest held-out expert trajectory; share per mode.
 - silhouette: of encoder means of held-out windows, by mode label.
+- heldout_self_precision: the held-out trajectories scored as samples against the others (how
+  the precision threshold fits the data); ``--reference FILE`` scores a file's trajectories as
+  the samples are (``learner/eval/reference.py``).
 """
 
 from __future__ import annotations
@@ -31,6 +34,8 @@ from common.envs import KinematicSpec, KinematicVecEnv
 from common.gaussian import mmd2, reparameterize
 from learner.algo.networks import Nets
 from learner.eval import figures, scores
+from learner.eval.reference import ReferenceError, check_reference, heldout_self_precision, score_reference
+from common.demos import load_demos
 from learner.data.checkpoint import CheckpointError, load_latest
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.data.task import Task, load_task
@@ -196,9 +201,16 @@ def _window_choice(arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Genera
 
 
 def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: int | None = None,
-                 seed: int = 0, figures_dir: Path | None = None, log=print) -> dict:
+                 seed: int = 0, figures_dir: Path | None = None, log=print, reference=None) -> dict:
     """``mmgail eval`` of a run (see the module docstring); with ``figures_dir`` also the quality
-    curve of the run's in-training evaluations where it has any."""
+    curve of the run's in-training evaluations where it has any; with ``reference`` (a path to
+    an ``.npz`` of point trajectories) that set scored as the samples are (``reference.py``)."""
+    if reference is not None and run.task.gym is not None:
+        raise ReferenceError("--reference: not yet available on Gymnasium tasks (point tasks only)")
+    ref = None
+    if reference is not None:            # a bad file ends before the work
+        ref = load_demos(Path(reference), min_length=2)
+        check_reference(ref, run.task.train.positions[0].shape[1], samples or run.cfg.eval_samples, str(reference))
     if run.task.gym is not None:
         from learner.eval.gym_eval import evaluate_gym
         result = evaluate_gym(run, trajectories=trajectories, samples=samples, seed=seed, figures_dir=figures_dir,
@@ -206,6 +218,10 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     else:
         result = _evaluate_points(run, trajectories=trajectories, samples=samples, seed=seed, figures_dir=figures_dir,
                                   log=log)
+    if ref is not None:
+        held, gts, low, high = heldout_references(run, trajectories)
+        result["reference"] = score_reference(ref, held, gts, low, high, samples=samples or run.cfg.eval_samples,
+                                              threshold=run.cfg.eval_precision_mse, source=str(reference))
     if figures_dir is not None:
         curve = quality_curve(run.run_dir)
         if curve:
@@ -231,12 +247,13 @@ def quality_curve(run_dir: Path) -> list[dict]:
     return rows
 
 
-def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int | None, seed: int,
-                     figures_dir: Path | None, log) -> dict:
-    cfg, task, nets, spec = run.cfg, run.task, run.nets, run.task.spec
-    rng = np.random.default_rng([seed, 2024])
+def heldout_references(run: LoadedRun, trajectories: int | None = None):
+    """The held-out trajectories a point task's evaluation scores against: ``trajectories`` (or
+    ``eval_trajectories``) of them, round robin over the modes where they are labelled, with
+    their positions normalized by the training demonstrations' box. Returns
+    ``(held, normalized positions, low, high)``; no random draws."""
+    cfg, task = run.cfg, run.task
     n_gt = min(trajectories or cfg.eval_trajectories, task.heldout.num_trajectories)
-    K = samples or cfg.eval_samples
     held = task.heldout
     if held.modes is not None:   # keep the modes balanced when taking a subset
         rank = np.empty(held.num_trajectories, dtype=np.int64)
@@ -248,7 +265,16 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
     else:
         held = held.subset(np.arange(n_gt))
     low, high = scores.position_bounds(list(task.train.positions))
-    gts = [scores.normalize(p, low, high) for p in held.positions]
+    return held, [scores.normalize(p, low, high) for p in held.positions], low, high
+
+
+def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int | None, seed: int,
+                     figures_dir: Path | None, log) -> dict:
+    cfg, task, nets, spec = run.cfg, run.task, run.nets, run.task.spec
+    rng = np.random.default_rng([seed, 2024])
+    K = samples or cfg.eval_samples
+    held, gts, low, high = heldout_references(run, trajectories)
+    n_gt = len(gts)
     starts = np.stack([p[0] for p in held.positions])
     arrays = build_expert_arrays(held, window=cfg.window, history=spec.history)
     latent = cfg.latent_dim
@@ -310,6 +336,7 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
     nearest, nearest_mse = scores.nearest_reference(cover_samples, gts)
     result["precision"] = float(np.mean(nearest_mse < cfg.eval_precision_mse))
     result["precision_mse"] = cfg.eval_precision_mse
+    result["heldout_self_precision"] = heldout_self_precision(gts, cfg.eval_precision_mse)
     result["runaway"] = scores.runaway_report(cover_samples, gts, nearest, nearest_mse, cfg.eval_precision_mse,
                                               z_prior[:len(cover_samples)])
     result["aggregate_posterior"] = (None if codes is None else

@@ -25,11 +25,12 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from common.motion_data import MotionDataError
     from learner.data.checkpoint import CheckpointError
     from learner.data.manifold import ManifoldError
+    from learner.eval.reference import ReferenceError
     from learner.runtime.ray_service import RayRuntimeError
     from learner.runtime.session import RunDirError
     from learner.runtime.stream import StreamError
     return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, RayRuntimeError, StreamError,
-            MotionDataError, ManifoldError, GymEnvError, FileNotFoundError)
+            MotionDataError, ManifoldError, GymEnvError, ReferenceError, FileNotFoundError)
 
 
 MAX_CODE = 1e6
@@ -114,7 +115,8 @@ def cmd_eval(args) -> int:
     if not writable and not args.no_figures:
         log(f"warning: {run_dir} is not writable: no figures, no eval.json (the JSON is printed)")
     result = evaluate_run(run, trajectories=args.trajectories, samples=args.samples, seed=args.seed,
-                          figures_dir=run_dir if writable and not args.no_figures else None, log=log)
+                          figures_dir=run_dir if writable and not args.no_figures else None, log=log,
+                          reference=args.reference)
     text = json.dumps(result, indent=2)
     print(text)
     if writable:
@@ -301,6 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--samples", type=int, help="samples per trajectory (default: the run's eval_samples)")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--no-figures", action="store_true")
+    e.add_argument("--reference", metavar="FILE.npz", help="also score these trajectories as if they were the "
+                   "run's samples (a noise floor: fresh draws of the generator that made the data); point tasks")
     e.set_defaults(func=cmd_eval)
 
     g = sub.add_parser("generate", help="generate trajectories: codes drawn from the prior (default), from the "
