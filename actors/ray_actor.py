@@ -12,7 +12,7 @@ import os
 import time
 
 
-from actors.worker import RolloutWorker
+from actors.worker import EpisodeRules, RolloutWorker
 from common.wire import encode_rollout
 
 SEND_HWM = 4            # messages queued per actor before send() blocks (backpressure)
@@ -23,17 +23,14 @@ class RolloutActor:
     """Plain class; :func:`remote_actor_class` turns it into a Ray actor."""
 
     def __init__(self, *, actor_index: int, endpoint: str, spec=None, expert=None, num_envs: int, latent_dim: int,
-                 seed: int, prior_episodes: float = 0.0, curve: dict | None = None, nice: int = 0,
-                 window_weighting: str = "windows", bootstrap_terminations: bool = False,
-                 between_episodes: float = 0.0) -> None:
+                 seed: int, rules: EpisodeRules = EpisodeRules(), curve: dict | None = None,
+                 nice: int = 0) -> None:
         import zmq
         if nice:
             os.nice(nice)
         self.actor_index = actor_index
         self._worker_args = dict(num_envs=num_envs, latent_dim=latent_dim, actor_index=actor_index, seed=seed,
-                                 prior_episodes=prior_episodes, window_weighting=window_weighting,
-                                 bootstrap_terminations=bootstrap_terminations,
-                                 between_episodes=between_episodes)
+                                 rules=rules)
         self.worker = None if spec is None else RolloutWorker(spec=spec, expert=expert, **self._worker_args)
         self._ctx = zmq.Context.instance()
         self._sock = self._ctx.socket(zmq.PUSH)

@@ -14,6 +14,8 @@ learner can bootstrap through the cut.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from common.envs import KinematicSpec
@@ -23,30 +25,53 @@ from common.trajectory import PRIOR_WINDOW, Rollout
 from common.expert_arrays import ExpertArrays
 
 
+@dataclass(frozen=True)
+class EpisodeRules:
+    """How a worker codes and starts its episodes (the config's episode keys, validated once)."""
+    prior_episodes: float = 0.0
+    between_episodes: float = 0.0
+    window_weighting: str = "windows"
+    bootstrap_terminations: bool = False
+    start_from_code: bool = False
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.prior_episodes <= 1.0:
+            raise ValueError(f"prior_episodes={self.prior_episodes} must lie in [0, 1]")
+        if not 0.0 <= self.between_episodes <= 1.0 - self.prior_episodes:
+            raise ValueError(f"between_episodes={self.between_episodes} must lie in [0, 1 - prior_episodes]")
+        if self.window_weighting not in ("windows", "trajectories"):
+            raise ValueError(f"window_weighting={self.window_weighting!r}: expected 'windows' or 'trajectories'")
+
+    @classmethod
+    def from_config(cls, cfg) -> "EpisodeRules":
+        return cls(prior_episodes=cfg.prior_episodes, between_episodes=cfg.between_episodes,
+                   window_weighting=cfg.window_weighting, bootstrap_terminations=cfg.bootstrap_terminations,
+                   start_from_code=cfg.start_from_code)
+
+
 class RolloutWorker:
     def __init__(self, *, spec: KinematicSpec, expert: ExpertArrays, num_envs: int, latent_dim: int,
-                 actor_index: int, seed: int, prior_episodes: float = 0.0,
-                 window_weighting: str = "windows", bootstrap_terminations: bool = False,
-                 between_episodes: float = 0.0) -> None:
+                 actor_index: int, seed: int, rules: EpisodeRules = EpisodeRules()) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs} must be >= 1")
-        if not 0.0 <= prior_episodes <= 1.0:
-            raise ValueError(f"prior_episodes={prior_episodes} must lie in [0, 1]")
-        self.prior_episodes = float(prior_episodes)
-        if not 0.0 <= between_episodes <= 1.0 - self.prior_episodes:
-            raise ValueError(f"between_episodes={between_episodes} must lie in [0, 1 - prior_episodes]")
-        self.between_episodes = float(between_episodes)
-        if window_weighting not in ("windows", "trajectories"):
-            raise ValueError(f"window_weighting={window_weighting!r}: expected 'windows' or 'trajectories'")
-        self.by_trajectory = window_weighting == "trajectories"
-        self.bootstrap_all = bool(bootstrap_terminations)
+        self.rules = rules
+        self.prior_episodes = float(rules.prior_episodes)
+        self.between_episodes = float(rules.between_episodes)
+        self.by_trajectory = rules.window_weighting == "trajectories"
+        self.bootstrap_all = bool(rules.bootstrap_terminations)
         self.spec, self.expert = spec, expert
+        if rules.start_from_code:
+            points = getattr(spec, "start_points", None)
+            if points is None or len(points) != expert.num_trajectories:
+                raise ValueError("start_from_code: the task's episodes must start at its demonstrations' first "
+                                 "points, one per demonstration (a user's .npz); this one's do not")
         self.num_envs, self.latent_dim, self.actor_index = num_envs, latent_dim, actor_index
         self.seed = seed
         self.rng = np.random.default_rng([seed, actor_index])
         self.env = spec.make_vec_env(num_envs, self.rng)
         self.model: NumpyActorModel | None = None
         self.version = -1
+        self._demo_codes: np.ndarray | None = None
         self._obs: np.ndarray | None = None
         self._win = np.zeros(num_envs, dtype=np.int64)
         self._eps = np.zeros((num_envs, latent_dim), dtype=np.float32)
@@ -57,6 +82,7 @@ class RolloutWorker:
         self.model = NumpyActorModel(weights, obs_dim=self.spec.obs_dim, act_dim=self.spec.act_dim,
                                      latent_dim=self.latent_dim, window=self.expert.window)
         self.version = int(version)
+        self._demo_codes = None
 
     def reseed(self, seed_words: list[int]) -> None:
         """Replace the rollout generator (sync mode derives one per version and actor)."""
@@ -97,13 +123,37 @@ class RolloutWorker:
         z = reparameterize(mu, logvar, eps)
         return np.where((win == PRIOR_WINDOW)[:, None], eps, z).astype(np.float32)
 
+    def _code_starts(self, win: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """``start_from_code``: an episode coded from a demonstration's window starts at that
+        demonstration's first point; a prior-coded one at the first point of the demonstration
+        whose code (the mean code of its first window, with the current weights) is nearest."""
+        x, points = self.expert, self.spec.start_points
+        traj = x.window_trajectory(np.maximum(win, 0))
+        prior = win == PRIOR_WINDOW
+        if prior.any():
+            if self._demo_codes is None:
+                self._demo_codes = self.model.encode(x.window_features(x.window_offsets[:-1]))[0]
+            d = ((z[prior][:, None, :] - self._demo_codes[None, :, :]) ** 2).sum(-1)
+            traj = traj.copy()
+            traj[prior] = d.argmin(axis=1)
+        return np.asarray(points[traj], dtype=np.float64)
+
+    def _start(self, mask: np.ndarray | None) -> np.ndarray:
+        """Reset the envs of ``mask`` (all when None) with new codes; the observations."""
+        if not self.rules.start_from_code:
+            obs = self.env.reset(mask=mask)
+            self._new_latents(np.ones(self.num_envs, dtype=bool) if mask is None else mask)
+            return obs
+        m = np.ones(self.num_envs, dtype=bool) if mask is None else mask
+        self._new_latents(m)
+        return self.env.reset(mask=mask, starts=self._code_starts(self._win[m], self._z[m]))
+
     def rollout(self, horizon: int) -> Rollout:
         if self.model is None:
             raise RuntimeError("RolloutWorker.rollout called before set_weights")
         B = self.num_envs
         if self._obs is None:
-            self._obs = self.env.reset()
-            self._new_latents(np.ones(B, dtype=bool))
+            self._obs = self._start(None)
         else:
             # weights changed since the episode's z was drawn: keep (window, eps), recompute z
             self._z = self._codes(self._win, self._eps)
@@ -133,8 +183,7 @@ class RolloutWorker:
                     final_env.extend(np.flatnonzero(cut).tolist())
                 ended.extend(zip(np.flatnonzero(done).tolist(), self._ep_len[done].tolist()))
                 self._ep_len[done] = 0
-                nxt = self.env.reset(mask=done)
-                self._new_latents(done)
+                nxt = self._start(done)
             self._obs = nxt
         self._last_ended = ended
         self._last_final_env = np.asarray(final_env, dtype=np.int64)

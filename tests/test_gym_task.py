@@ -105,7 +105,7 @@ def test_minari_dataset_alone_rebuilds_its_environment(tmp_path, capsys):
 
 
 def test_truncated_ends_carry_their_final_observation_and_are_bootstrapped(tmp_path):
-    from actors.worker import RolloutWorker
+    from actors.worker import EpisodeRules, RolloutWorker
     from common.config import TrainConfig
     from common.expert_arrays import build_expert_arrays
     from tests.learner_helper import Learner
@@ -162,7 +162,7 @@ def test_bootstrap_terminations_reports_every_end_for_bootstrapping():
     observations sent); with bootstrap_terminations every end carries its final observation."""
     import gymnasium as gym
 
-    from actors.worker import RolloutWorker
+    from actors.worker import EpisodeRules, RolloutWorker
     from common.expert_arrays import build_expert_arrays
     from common.gym_env import probe_gym_spec
     from common.demos import ExpertSet
@@ -193,7 +193,7 @@ def test_bootstrap_terminations_reports_every_end_for_bootstrapping():
     weights = {k: v.detach().numpy() for k, v in nets.state_dict().items()}
     for boot, want in ((False, 0), (True, 3)):
         w = RolloutWorker(spec=spec, expert=x, num_envs=1, latent_dim=2, actor_index=0, seed=0,
-                          bootstrap_terminations=boot)
+                          rules=EpisodeRules(bootstrap_terminations=boot))
         w.set_weights(weights, 0)
         r = w.rollout(9)
         assert int(r.dones.sum()) == 3 and int(r.truncated.sum()) == want

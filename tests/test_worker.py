@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from actors.worker import RolloutWorker
+from actors.worker import EpisodeRules, RolloutWorker
 from common.config import TrainConfig
 from learner.data.task import generate_experts
 from learner.data.tasks.traffic import spec as traffic_spec
@@ -79,13 +79,13 @@ def test_prior_episodes_code_a_share_of_episodes_from_the_prior():
     learner, w0, arrays = _setup(num_envs=8)
     ref = w0.rollout(120)
     same = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
-                         prior_episodes=0.0)
+                         rules=EpisodeRules(prior_episodes=0.0))
     same.set_weights(learner.actor_weights(), 3)
     r0 = same.rollout(120)
     assert np.array_equal(r0.actions, ref.actions) and np.array_equal(r0.window_idx, ref.window_idx)
 
     w = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
-                      prior_episodes=0.5)
+                      rules=EpisodeRules(prior_episodes=0.5))
     w.set_weights(learner.actor_weights(), 3)
     r = w.rollout(400)
     starts = np.concatenate([np.ones((1, 8), bool), r.dones[:-1]])      # first step of each episode
@@ -114,7 +114,7 @@ def test_prior_episodes_code_a_share_of_episodes_from_the_prior():
     assert m["rollout/prior_coded_share"] == pytest.approx(prior.mean())
     with pytest.raises(ValueError, match="prior_episodes"):
         RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=1, latent_dim=2, actor_index=0, seed=0,
-                      prior_episodes=1.5)
+                      rules=EpisodeRules(prior_episodes=1.5))
 
 
 def test_trajectory_weighting_draws_each_demonstration_alike():
@@ -130,7 +130,7 @@ def test_trajectory_weighting_draws_each_demonstration_alike():
     shares = {}
     for weighting in ("windows", "trajectories"):
         w = RolloutWorker(spec=spec, expert=x, num_envs=4000, latent_dim=2, actor_index=0, seed=3,
-                          window_weighting=weighting)
+                          rules=EpisodeRules(window_weighting=weighting))
         w.model = type("M", (), {"encode": staticmethod(lambda f: (np.zeros((len(f), 2)), np.zeros((len(f), 2))))})()
         w._new_latents(np.ones(4000, dtype=bool))
         shares[weighting] = float(np.mean(x.window_trajectory(w._win) == 1))
@@ -144,13 +144,13 @@ def test_between_episodes_code_episodes_between_two_demonstrations():
     learner, w0, arrays = _setup(num_envs=8)
     ref = w0.rollout(120)
     same = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
-                         between_episodes=0.0)
+                         rules=EpisodeRules(between_episodes=0.0))
     same.set_weights(learner.actor_weights(), 3)
     r0 = same.rollout(120)
     assert np.array_equal(r0.actions, ref.actions) and np.array_equal(r0.eps, ref.eps)
 
     w = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
-                      between_episodes=1.0)
+                      rules=EpisodeRules(between_episodes=1.0))
     w.set_weights(learner.actor_weights(), 3)
     r = w.rollout(200)
     assert np.all(r.window_idx == PRIOR_WINDOW)
@@ -162,4 +162,39 @@ def test_between_episodes_code_episodes_between_two_demonstrations():
     assert len(np.unique(e[:, 0])) > 4                 # several episodes, each its own blend
     with pytest.raises(ValueError, match="between_episodes"):
         RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=1, latent_dim=2, actor_index=0, seed=0,
-                      prior_episodes=0.5, between_episodes=0.6)
+                      rules=EpisodeRules(prior_episodes=0.5, between_episodes=0.6))
+
+
+def test_start_from_code_starts_each_episode_where_its_code_comes_from():
+    """start_from_code on a user-style task whose modes start apart: an episode coded from a window
+    starts at that window's demonstration's first point; a prior-coded one at the first point of
+    the demonstration whose first window's mean code is nearest to its z. Off: a random
+    demonstration's first point, whatever the code. A task without demonstration starts refuses."""
+    from common.envs import custom_spec_from_demos
+    from learner.data import suite
+    es = suite.generate("slow", 3, seed=0)            # three modes that start in different places
+    spec = custom_spec_from_demos(es)
+    cfg = TrainConfig(window=4)
+    arrays = build_expert_arrays(es, window=cfg.window, history=5)
+    learner = Learner(cfg, spec, arrays)
+    starts = np.stack([p[0] for p in es.positions])
+
+    def first_positions(rules):
+        w = RolloutWorker(spec=spec, expert=arrays, num_envs=64, latent_dim=2, actor_index=0, seed=1, rules=rules)
+        w.set_weights(learner.actor_weights(), 0)
+        r = w.rollout(1)
+        return r.obs[0, :, -2:].astype(np.float64), r.window_idx[0], r.eps[0], w
+
+    pos, win, _, _ = first_positions(EpisodeRules(start_from_code=True))
+    own = starts[arrays.window_trajectory(win)]
+    assert np.allclose(pos, own, atol=1e-6)
+    pos, win, eps, w = first_positions(EpisodeRules(start_from_code=True, prior_episodes=1.0))
+    codes = learner.nets.encoder(torch.from_numpy(arrays.window_features(arrays.window_offsets[:-1])))[0]
+    nearest = ((eps[:, None, :] - codes.detach().numpy()[None]) ** 2).sum(-1).argmin(1)
+    assert np.allclose(pos, starts[nearest], atol=1e-5)
+    pos, win, _, _ = first_positions(EpisodeRules())
+    mismatched = ~np.all(np.isclose(pos, starts[arrays.window_trajectory(win)], atol=1e-6), axis=1)
+    assert mismatched.mean() > 0.3                     # off: the start ignores the code
+    with pytest.raises(ValueError, match="start_from_code"):
+        RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=2, latent_dim=2, actor_index=0, seed=0,
+                      rules=EpisodeRules(start_from_code=True))

@@ -70,7 +70,13 @@ def load_task(cfg: TrainConfig, run_dir: str | Path | None = None, *, log: Calla
     """Build the task of ``cfg.env``. A task that trains something of its own before the run (the
     motion manifold) keeps it in ``run_dir``, loads it from there when present, and with
     ``must_have_manifold`` refuses to train it anew."""
-    return task_module(cfg.env).load(cfg, run_dir, log=log, must_have_manifold=must_have_manifold)
+    task = task_module(cfg.env).load(cfg, run_dir, log=log, must_have_manifold=must_have_manifold)
+    if cfg.start_from_code:
+        points = getattr(task.spec, "start_points", None)
+        if points is None or len(points) != task.train.num_trajectories:
+            raise ConfigError(f"start_from_code: {cfg.env}'s episodes do not start at its demonstrations' first "
+                              "points (only a user's .npz does); set start_from_code=false")
+    return task
 
 
 def run_name(cfg: TrainConfig) -> str:

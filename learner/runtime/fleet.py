@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 
+from actors.worker import EpisodeRules
 from common.config import TrainConfig
 from common.gym_env import GymEnvError
 from learner.runtime.telemetry import Telemetry
@@ -41,8 +42,7 @@ class Fleet:
         return self.cls.options(name=None).remote(
             actor_index=i, endpoint=self.endpoint,
             num_envs=self.cfg.envs_per_actor, latent_dim=self.cfg.latent_dim, seed=self.cfg.seed,
-            prior_episodes=self.cfg.prior_episodes, window_weighting=self.cfg.window_weighting,
-            bootstrap_terminations=self.cfg.bootstrap_terminations, between_episodes=self.cfg.between_episodes,
+            rules=EpisodeRules.from_config(self.cfg),
             curve=self.curve(i) if self.curve else None, nice=self.cfg.actor_nice)
 
     def submit(self, i: int, weights_ref, version: int, seed_words) -> None:

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from actors.worker import RolloutWorker
+from actors.worker import EpisodeRules, RolloutWorker
 from common.config import TrainConfig
 from learner.runtime.loop import RunnerHooks, StepResult, run_loop
 from learner.runtime.session import TrainingSession
@@ -29,9 +29,7 @@ class InlineRunner(RunnerHooks):
         self.checkpoint_every = cfg.checkpoint_every
         self.worker = RolloutWorker(spec=s.task.spec, expert=s.expert, num_envs=cfg.actors * cfg.envs_per_actor,
                                     latent_dim=cfg.latent_dim, actor_index=0, seed=cfg.seed,
-                                    prior_episodes=cfg.prior_episodes, window_weighting=cfg.window_weighting,
-                                    bootstrap_terminations=cfg.bootstrap_terminations,
-                                    between_episodes=cfg.between_episodes)
+                                    rules=EpisodeRules.from_config(cfg))
 
     def step(self, it: int, stop) -> StepResult:
         t0 = time.perf_counter()
