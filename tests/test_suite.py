@@ -84,3 +84,29 @@ def test_eval_scores_a_fresh_draw_of_the_generator_as_the_noise_floor(tmp_path, 
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and what in err[0], err
     assert (run / "eval.json").read_bytes() == before
+
+
+def test_a_start_from_code_run_generates_and_evaluates_from_each_codes_start(tmp_path, capsys):
+    """With start_from_code, generate starts each code where the training demonstration with the
+    nearest mean code starts (not all at one point), and eval's precision samples do the same."""
+    from learner.eval.evaluate import code_starts, load_run
+    from learner.tools.cli import main
+    from tests.test_cli import TINY
+    data = tmp_path / "slow.npz"
+    assert main(["demos", "--suite", "slow", "--per-mode", "4", "--out", str(data)]) == 0
+    run = tmp_path / "run"
+    assert main(["train", "--env", str(data), "--out", str(run), "--iterations", "2", *TINY,
+                 "--set", "start_from_code=true", "--set", "window=4"]) == 0
+    capsys.readouterr()
+    assert main(["generate", str(run), "--samples", "12", "--length", "20", "--out", str(tmp_path / "g")]) == 0
+    info = json.loads(capsys.readouterr().out)
+    loaded = load_run(run)
+    z = np.asarray(info["z"])
+    assert np.allclose(info["start"], code_starts(loaded, z))
+    firsts = np.stack([p[0] for p in loaded.task.train.positions])
+    assert all(np.isclose(firsts, s).all(axis=1).any() for s in np.asarray(info["start"]))
+    assert len({tuple(s) for s in np.asarray(info["start"]).round(9)}) > 1      # not one point for all
+    assert np.allclose(np.load(tmp_path / "g.npz")["positions"][:, 0], info["start"])
+    assert main(["eval", str(run), "--samples", "6", "--no-figures"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert 0.0 <= res["precision"] <= 1.0 and res["mode_coverage"] is not None

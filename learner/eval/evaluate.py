@@ -10,7 +10,10 @@ its first point; one that stops early is padded with its last point.
 - S-MSE: ``eval_samples`` codes z ~ N(0, I), the same set for every held-out trajectory; the
   closest rollout counts; averaged.
 - mode coverage: prior sample j, rolled out from held-out trajectory j's start, takes the mode
-  of the nearest held-out expert trajectory; share per mode.
+  of the nearest held-out expert trajectory; share per mode. A run with ``start_from_code``
+  starts sample j where the training demonstration nearest its code starts instead, runs it
+  for the longest held-out length, and compares it with each held-out trajectory over that
+  trajectory's length (precision, mode coverage and ``generate`` alike).
 - silhouette: of encoder means of held-out windows, by mode label.
 - heldout_self_precision: the held-out trajectories scored as samples against the others (how
   the precision threshold fits the data); ``--reference FILE`` scores a file's trajectories as
@@ -319,6 +322,12 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
             if i < K:
                 cover_samples.append(scores.align(block[i], len(gts[i])))
     s_mse = acc_s.mean()
+    if cfg.start_from_code:      # precision samples start where their code's demonstration starts
+        n_cover = len(cover_samples)
+        steps = max(len(g) for g in gts) - 1
+        pos = rollout_positions(nets, spec, z_prior[:n_cover], code_starts(run, z_prior[:n_cover]), steps,
+                                deterministic=det, rng=rng)
+        cover_samples = list(scores.normalize(pos, low, high))
     result: dict = {
         "checkpoint": _rel(run.checkpoint, run.run_dir) if run.checkpoint is not None else None,
         "iteration": run.iteration, "weights": run.weights, "env": cfg.env,
@@ -575,10 +584,23 @@ def draw_codes(run: LoadedRun, n: int, *, from_demos: bool, rng: np.random.Gener
     return reparameterize(mu.astype(np.float64), logvar.astype(np.float64), rng.standard_normal(mu.shape))
 
 
+def code_starts(run: LoadedRun, z: np.ndarray) -> np.ndarray:
+    """``start_from_code``: for each code, the first point of the training demonstration whose
+    mean code (of its first window) is nearest, as the actors start prior-coded episodes."""
+    arrays = build_expert_arrays(run.task.train, window=run.cfg.window, history=run.task.spec.history)
+    with torch.no_grad():
+        mu, _ = run.nets.encoder(torch.from_numpy(arrays.window_features(arrays.window_offsets[:-1])))
+    mu = mu.numpy().astype(np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    nearest = ((z[:, None, :] - mu[None, :, :]) ** 2).sum(-1).argmin(axis=1)
+    return np.stack([np.asarray(run.task.train.positions[i][0], dtype=np.float64) for i in nearest])
+
+
 def start_point(run: LoadedRun, *, point=None, demo: int | None = None) -> np.ndarray:
     """Where generated trajectories start: ``point`` (checked against the task's valid region),
     the first position of training demonstration ``demo``, or by default the task's first
-    start point (its start centre when it has none)."""
+    start point (its start centre when it has none); None where each code starts at its own
+    demonstration's start (``start_from_code``)."""
     spec = run.task.spec
     if point is not None and demo is not None:
         raise ValueError("give --start or --start-demo, not both")
@@ -601,6 +623,8 @@ def start_point(run: LoadedRun, *, point=None, demo: int | None = None) -> np.nd
             raise ValueError(f"--start {p.tolist()}: must lie strictly inside the task's valid region "
                              f"{low.tolist()} .. {high.tolist()}")
         return p
+    if run.cfg.start_from_code:
+        return None                       # each code's own start (code_starts)
     return (np.asarray(spec.start_center, dtype=np.float64) if spec.start_points is None
             else np.asarray(spec.start_points[0], dtype=np.float64))
 
@@ -621,13 +645,14 @@ def generate(run: LoadedRun, z: np.ndarray, *, steps: int | None, out_npz: Path,
     if z.shape[1] != run.cfg.latent_dim:
         raise ValueError(f"--z has {z.shape[1]} values; this run's latent dimension is {run.cfg.latent_dim}")
     start = start_point(run) if start is None else np.asarray(start, dtype=np.float64)
+    starts = code_starts(run, z) if start is None else np.repeat(start[None], len(z), axis=0)
     rng = np.random.default_rng(seed)
-    pos = rollout_positions(run.nets, spec, z, np.repeat(start[None], len(z), axis=0), steps,
-                            deterministic=run.cfg.eval_deterministic, rng=rng)
+    pos = rollout_positions(run.nets, spec, z, starts, steps, deterministic=run.cfg.eval_deterministic, rng=rng)
     atomic_write(out_npz, lambda fh: np.savez(fh, positions=pos, z=z))
     figures.plot_generated(out_png, list(pos), [f"z={np.array2string(zz, precision=2)}" for zz in z],
                            f"{Path(run.cfg.env).stem}: generated trajectories")
-    info = {"npz": str(out_npz), "png": str(out_png), "steps": steps, "start": start.tolist(), "z": z.tolist()}
+    info = {"npz": str(out_npz), "png": str(out_png), "steps": steps,
+            "start": starts.tolist() if start is None else start.tolist(), "z": z.tolist()}
     if run.task.motion is not None:
         from learner.eval.motion_out import write_motion_outputs
         info["motion"] = write_motion_outputs(run.task, pos, z, out_npz.with_suffix(""),
