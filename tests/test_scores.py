@@ -464,6 +464,13 @@ def test_reference_scores_and_heldout_self_precision_against_naive_loops():
     assert got["precision"] == pytest.approx(np.mean([e < 2e-3 for _, e in near]))
     shares = np.bincount([held.modes[j] for j, _ in near], minlength=2) / 3
     assert got["mode_coverage"] == {"a": shares[0], "b": shares[1]}
+    # own starts (start_from_code runs): the samples keep their start and length; S-MSE as before
+    own = score_reference(ref, held, gts, low, high, samples=3, threshold=2e-3, source="x", own_starts=True)
+    mine = [(np.asarray(r) - low) / (high - low) for r in ref.positions[:3]]
+    errs = [[np.mean((g - fit(c, len(g))) ** 2) for g in gts] for c in mine]
+    assert own["precision"] == pytest.approx(np.mean([min(e) < 2e-3 for e in errs]))
+    assert own["s_mse_x1e3"] == got["s_mse_x1e3"]
+    assert own["mode_coverage"]["a"] == pytest.approx(np.mean([held.modes[int(np.argmin(e))] == 0 for e in errs]))
     # the held-out set scored against itself: every trajectory, translated to its own start, is exact
     same = score_reference(held, held, gts, low, high, samples=3, threshold=1e-12, source="x")
     assert same["s_mse_x1e3"] == pytest.approx(0.0, abs=1e-20) and same["precision"] == 1.0

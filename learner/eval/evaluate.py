@@ -224,7 +224,8 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     if ref is not None:
         held, gts, low, high = heldout_references(run, trajectories)
         result["reference"] = score_reference(ref, held, gts, low, high, samples=samples or run.cfg.eval_samples,
-                                              threshold=run.cfg.eval_precision_mse, source=str(reference))
+                                              threshold=run.cfg.eval_precision_mse, source=str(reference),
+                                              own_starts=run.cfg.start_from_code)
     if figures_dir is not None:
         curve = quality_curve(run.run_dir)
         if curve:

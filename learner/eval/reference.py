@@ -40,8 +40,10 @@ def check_reference(reference: ExpertSet, dim: int, samples: int, source: str) -
 
 
 def score_reference(reference: ExpertSet, held: ExpertSet, gts: list[np.ndarray], low, high, *, samples: int,
-                    threshold: float, source: str) -> dict:
-    """The reference set's S-MSE, precision and mode shares (see the module docstring)."""
+                    threshold: float, source: str, own_starts: bool = False) -> dict:
+    """The reference set's S-MSE, precision and mode shares (see the module docstring). With
+    ``own_starts`` (a run with ``start_from_code``) the precision samples keep their own start
+    and length, as that run's prior samples start where their code's demonstration starts."""
     check_reference(reference, gts[0].shape[1], samples, source)
     ref = [np.asarray(r, dtype=np.float64) - r[0] for r in reference.positions[:samples]]   # each from its start
     starts = [np.asarray(p[0], dtype=np.float64) for p in held.positions]
@@ -50,8 +52,10 @@ def score_reference(reference: ExpertSet, held: ExpertSet, gts: list[np.ndarray]
     for i, start in enumerate(starts):
         moved = [scores.normalize(r + start, low, high) for r in ref]
         acc.update(np.full(len(moved), i), moved)
-        if i < len(moved):
+        if i < len(moved) and not own_starts:
             cover.append(scores.align(moved[i], len(gts[i])))
+    if own_starts:
+        cover = [scores.normalize(r, low, high) for r in reference.positions[:min(samples, len(gts))]]
     nearest, mse = scores.nearest_reference(cover, gts)
     out = {"file": source, "samples": samples, "s_mse_x1e3": acc.mean() * 1e3,
            "precision": float(np.mean(mse < threshold))}
