@@ -42,17 +42,18 @@ class Table:
 
 TABLES = (
     Table("circle", "circle", (
-        Row("defaults", "results_circle_quality.json", "defaults: MMD 10 + disc_lr 4e-4 + corrective 0.2"),
-        Row("the paper's configuration (`--config docs/paper.toml`)", "results_circle_quality.json", "paper config"),
+        Row("defaults", "results_circle_quality.json", "defaults, per-part evaluation streams (2026-12-18)"),
+        Row("the paper's configuration (`--config docs/paper.toml`)", "results_circle_quality.json",
+            "paper config, per-part evaluation streams (2026-12-18)"),
     ), ("s_mse", "r_mse", "precision", "min_share")),
     Table("traffic", "traffic", (
-        Row("defaults", "results_traffic_quality.json", "defaults (traffic): MMD 10 + disc_lr 4e-4, corrective term off"),
+        Row("defaults", "results_traffic_quality.json", "defaults (traffic), per-part evaluation streams (2026-12-18)"),
         Row("the paper's configuration (`--config docs/paper.toml`)", "results_traffic_quality.json",
-            "paper config (docs/paper.toml)"),
+            "paper config, per-part evaluation streams (2026-12-18)"),
     ), ("s_mse", "r_mse", "precision", "min_share"), digits=4),
     Table("maze3", "maze3", (
-        Row("defaults, 3,000 iterations", "results_maze3.json", "landed_defaults"),
-        Row("the same runs continued to 4,500 iterations", "results_maze3.json", "continued_to_4500"),
+        Row("defaults, 3,000 iterations", "results_maze3.json", "landed_defaults_part_streams"),
+        Row("the same runs continued to 4,500 iterations", "results_maze3.json", "continued_to_4500_part_streams"),
     ), ("s_mse", "r_mse", "precision", "success", "min_share")),
     Table("motion", "motion", (
         Row("the paper's configuration, one seed (`docs/paper.toml`; today's defaults not run yet)",

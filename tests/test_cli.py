@@ -359,3 +359,23 @@ def test_the_quality_curve_figure_comes_from_the_in_training_evaluations(tmp_pat
     assert "fig_quality_curve.png" in res["figures"] and (out / "fig_quality_curve.png").stat().st_size > 1000
     rc, plain = _train(tmp_path, "--set", "eval_every=0", name="plain")
     assert quality_curve(plain) == []
+
+
+def test_a_change_in_one_evaluation_part_moves_no_number_of_another(tmp_path, capsys, monkeypatch):
+    """Each part of eval draws from its own stream: making the reconstructions draw more random
+    numbers leaves the prior samples' scores (S-MSE, precision, mode shares) as they were."""
+    rc, out = _train(tmp_path)
+    assert rc == 0
+    from learner.eval import evaluate as ev
+    run = ev.load_run(out)
+    before = ev.evaluate_run(run, trajectories=6, samples=6, log=lambda m: None)
+    real = ev.posterior_codes
+
+    def greedy(nets, arrays, traj, rng):
+        rng.standard_normal(1000)                  # a part that now draws more
+        return real(nets, arrays, traj, rng)
+    monkeypatch.setattr(ev, "posterior_codes", greedy)
+    after = ev.evaluate_run(run, trajectories=6, samples=6, log=lambda m: None)
+    for key in ("s_mse", "precision", "mode_coverage"):
+        assert after[key] == before[key], key
+    assert after["r_mse"] != before["r_mse"]        # the reconstructions' own numbers did move

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import zlib
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -235,6 +236,14 @@ def evaluate_run(run: LoadedRun, *, trajectories: int | None = None, samples: in
     return result
 
 
+def part_rng(seed: int, part: str) -> np.random.Generator:
+    """The random stream of one part of an evaluation (``reconstructions``, ``prior``,
+    ``precision``, ``codes``, ``gaits``, ``figures``): seeded by the evaluation seed and
+    the part's name, so that a change to one part, or to the order of the parts, moves no number
+    of another."""
+    return np.random.default_rng([int(seed), 2024, zlib.crc32(part.encode())])
+
+
 def quality_curve(run_dir: Path) -> list[dict]:
     """The in-training evaluations (``eval/*``) of a run's ``metrics.jsonl``, with their iteration."""
     path = Path(run_dir) / "metrics.jsonl"
@@ -275,7 +284,6 @@ def heldout_references(run: LoadedRun, trajectories: int | None = None):
 def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int | None, seed: int,
                      figures_dir: Path | None, log) -> dict:
     cfg, task, nets, spec = run.cfg, run.task, run.nets, run.task.spec
-    rng = np.random.default_rng([seed, 2024])
     K = samples or cfg.eval_samples
     held, gts, low, high = heldout_references(run, trajectories)
     n_gt = len(gts)
@@ -289,11 +297,9 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
     log(f"evaluating {name} (iteration {run.iteration}) on {n_gt} held-out trajectories x {K} samples")
     # R-MSE (models with an encoder) ------------------------------------------------------------
     has_encoder = nets.spec.has_encoder
-    # one code of trajectory 0, unused: it keeps the random stream (and so every number) as
-    # earlier versions of this evaluation drew it
-    posterior_codes(nets, arrays, np.zeros(1, dtype=np.int64), rng)
     r_mse = None
     if has_encoder:
+        rng = part_rng(seed, "reconstructions")
         acc_r = scores.MinMseAccumulator(gts)
         for c0 in range(0, n_gt, per_chunk):
             ids = np.arange(c0, min(n_gt, c0 + per_chunk))
@@ -307,6 +313,7 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
                 acc_r.update(np.full(K, i), pos[j * K:(j + 1) * K])
         r_mse = acc_r.mean()
     # S-MSE and mode coverage -------------------------------------------------------------------
+    rng = part_rng(seed, "prior")
     z_prior = rng.standard_normal((K, latent))
     acc_s = scores.MinMseAccumulator(gts)
     cover_samples = []
@@ -327,7 +334,7 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
         n_cover = len(cover_samples)
         steps = max(len(g) for g in gts) - 1
         pos = rollout_positions(nets, spec, z_prior[:n_cover], code_starts(run, z_prior[:n_cover]), steps,
-                                deterministic=det, rng=rng)
+                                deterministic=det, rng=part_rng(seed, "precision"))
         cover_samples = list(scores.normalize(pos, low, high))
     result: dict = {
         "checkpoint": _rel(run.checkpoint, run.run_dir) if run.checkpoint is not None else None,
@@ -340,7 +347,7 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
     # latent codes of held-out windows (trajectories for cvae-bc) ------------------------------------
     per_traj = CODE_SOURCES[nets.spec.codes].per_trajectory if nets.spec.has_encoder else 8
     wtraj = np.repeat(np.arange(n_gt), per_traj)
-    codes = posterior_codes(nets, arrays, wtraj, rng)
+    codes = posterior_codes(nets, arrays, wtraj, part_rng(seed, "codes"))
     means = None if codes is None else codes[0]
     wmodes = held.modes[wtraj] if held.modes is not None else None
     nearest, nearest_mse = scores.nearest_reference(cover_samples, gts)
@@ -368,11 +375,12 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
         result["clusters"] = unlabeled_clusters(gts, nearest, nearest_mse, cfg.eval_precision_mse, seed)
 
     if task.motion is not None and means is not None and held.modes is not None and len(np.unique(held.modes)) == 2:
-        result["interpolation"] = motion_interpolation(run, means, wmodes, starts, held.modes, rng,
+        result["interpolation"] = motion_interpolation(run, means, wmodes, starts, held.modes, part_rng(seed, "gaits"),
                                                        figures_dir=figures_dir)
 
     if figures_dir is not None:
-        paths = _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, figures_dir, rng)
+        paths = _figures(run, held, gts, starts, arrays, means, wmodes, names, low, high, figures_dir,
+                         part_rng(seed, "figures"))
         result["figures"] = [_rel(f, run.run_dir) for f in paths]
     clusters = result.get("clusters")
     if figures_dir is not None and clusters is not None and clusters["k"] > 1 and held.positions[0].shape[1] >= 2:

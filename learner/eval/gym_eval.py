@@ -142,9 +142,8 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
     """``mmgail eval`` of a run on a Gymnasium task (see the module docstring)."""
     from common.expert_arrays import build_expert_arrays
     from learner.eval.evaluate import _rel as rel
-    from learner.eval.evaluate import aggregate_posterior, model_size_mb, posterior_codes
+    from learner.eval.evaluate import aggregate_posterior, model_size_mb, part_rng, posterior_codes
     cfg, task, nets, spec, info = run.cfg, run.task, run.nets, run.task.spec, run.task.gym
-    rng = np.random.default_rng([seed, 2026])
     held = task.heldout
     n_gt = min(trajectories or cfg.eval_trajectories, held.num_trajectories)
     pick = _balanced(held.modes, n_gt)
@@ -160,6 +159,7 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         f"{K} prior samples")
 
     # prior samples ---------------------------------------------------------------------------
+    rng = part_rng(seed, "prior")
     z = rng.standard_normal((K, cfg.latent_dim))
     prior = rollout_gym(nets, spec, z, rng=rng, deterministic=det, positions=info.positions)
     paths = prior.paths()
@@ -229,6 +229,7 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
     codes = None
     if nets.spec.has_encoder:
         traj = np.repeat(np.arange(n_gt), RECONSTRUCTIONS)
+        rng = part_rng(seed, "reconstructions")
         mu, logvar = posterior_codes(nets, arrays, traj, rng)
         zr = reparameterize(mu, logvar, rng.standard_normal(mu.shape))
         rec = rollout_gym(nets, spec, zr, rng=rng, deterministic=det,
@@ -247,7 +248,7 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         result["reconstructions_per_trajectory"] = RECONSTRUCTIONS
         result["reconstruction_starts"] = "recorded reset seeds" if seeds is not None else "fresh resets"
         wtraj = np.repeat(np.arange(n_gt), 8)
-        codes = posterior_codes(nets, arrays, wtraj, rng)
+        codes = posterior_codes(nets, arrays, wtraj, part_rng(seed, "codes"))
         result["aggregate_posterior"] = aggregate_posterior(codes[0], codes[1], np.random.default_rng([seed, 2025]))
         if held.modes is not None and len(np.unique(held.modes)) > 1:
             result["silhouette"] = scores.silhouette(codes[0], held.modes[wtraj])
