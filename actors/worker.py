@@ -22,7 +22,7 @@ from common.envs import KinematicSpec
 from common.gaussian import reparameterize
 from common.numpy_policy import NumpyActorModel
 from common.trajectory import PRIOR_WINDOW, Rollout
-from common.expert_arrays import ExpertArrays
+from common.expert_arrays import ExpertArrays, nearest_demonstration
 
 
 @dataclass(frozen=True)
@@ -133,9 +133,8 @@ class RolloutWorker:
         if prior.any():
             if self._demo_codes is None:
                 self._demo_codes = self.model.encode(x.window_features(x.window_offsets[:-1]))[0]
-            d = ((z[prior][:, None, :] - self._demo_codes[None, :, :]) ** 2).sum(-1)
             traj = traj.copy()
-            traj[prior] = d.argmin(axis=1)
+            traj[prior] = nearest_demonstration(z[prior], self._demo_codes)
         return np.asarray(points[traj], dtype=np.float64)
 
     def _start(self, mask: np.ndarray | None) -> np.ndarray:

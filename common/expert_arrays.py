@@ -89,6 +89,15 @@ class ExpertArrays:
         return feats.reshape(len(idx), -1)
 
 
+def nearest_demonstration(z: np.ndarray, demo_codes: np.ndarray) -> np.ndarray:
+    """``start_from_code``'s rule, shared by the actors and evaluation: for each code in ``z``
+    (n, latent), the demonstration whose code (``demo_codes`` (N, latent): the mean code of each
+    demonstration's first window, ``ExpertArrays.window_offsets[:-1]``) is nearest."""
+    z = np.asarray(z, dtype=np.float64)
+    codes = np.asarray(demo_codes, dtype=np.float64)
+    return ((z[:, None, :] - codes[None, :, :]) ** 2).sum(-1).argmin(axis=1)
+
+
 def build_expert_arrays(demos: ExpertSet, *, window: int, history: int) -> ExpertArrays:
     lengths = []
     states, actions = [], []

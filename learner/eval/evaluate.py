@@ -41,7 +41,7 @@ from learner.eval import figures, scores
 from learner.eval.reference import ReferenceError, check_reference, heldout_self_precision, score_reference
 from common.demos import load_demos
 from learner.data.checkpoint import CheckpointError, load_latest
-from common.expert_arrays import ExpertArrays, build_expert_arrays
+from common.expert_arrays import ExpertArrays, build_expert_arrays, nearest_demonstration
 from learner.data.task import Task, load_task
 from learner.algo.averaging import averaged_state
 from learner.algo.state import build_nets
@@ -327,11 +327,11 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
         for j, i in enumerate(ids):
             block = pos[j * K:(j + 1) * K]
             acc_s.update(np.full(K, i), block)
-            if i < K:
+            if i < K and not cfg.start_from_code:
                 cover_samples.append(scores.align(block[i], len(gts[i])))
     s_mse = acc_s.mean()
     if cfg.start_from_code:      # precision samples start where their code's demonstration starts
-        n_cover = len(cover_samples)
+        n_cover = min(K, n_gt)
         steps = max(len(g) for g in gts) - 1
         pos = rollout_positions(nets, spec, z_prior[:n_cover], code_starts(run, z_prior[:n_cover]), steps,
                                 deterministic=det, rng=part_rng(seed, "precision"))
@@ -599,9 +599,7 @@ def code_starts(run: LoadedRun, z: np.ndarray) -> np.ndarray:
     arrays = build_expert_arrays(run.task.train, window=run.cfg.window, history=run.task.spec.history)
     with torch.no_grad():
         mu, _ = run.nets.encoder(torch.from_numpy(arrays.window_features(arrays.window_offsets[:-1])))
-    mu = mu.numpy().astype(np.float64)
-    z = np.asarray(z, dtype=np.float64)
-    nearest = ((z[:, None, :] - mu[None, :, :]) ** 2).sum(-1).argmin(axis=1)
+    nearest = nearest_demonstration(z, mu.numpy())
     return np.stack([np.asarray(run.task.train.positions[i][0], dtype=np.float64) for i in nearest])
 
 
