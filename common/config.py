@@ -215,6 +215,12 @@ class TrainConfig:
                                "length of its demonstrations) or 'trajectories' (a demonstration uniformly, then a "
                                "window in it: each demonstration counts once).", choices=("windows", "trajectories"),
                                area="algorithm")
+    encoder_constants: str = _f("keep", "What the encoder does with observation columns that are constant within every "
+                                "demonstration but differ between them (episode context the policy observes at every "
+                                "step, such as a goal drawn at reset): 'keep' them in its windows, or 'hide' them (each "
+                                "reads as its mean), so that a code says how a demonstration behaves and not which "
+                                "episode it came from. A code that knows its episode's goal steers the policy wrong "
+                                "from any other reset (maze3).", choices=("keep", "hide"), area="algorithm")
     mmd_coef: float = _f(10.0, "Weight of MMD^2 between the encoder means of expert windows (all together: the "
                          "aggregate posterior) and N(0, I), so that prior samples land where the policy learned "
                          "(0 = off, the paper's model; see the README's quality results).", lo=0, area="algorithm")

@@ -98,6 +98,22 @@ def nearest_demonstration(z: np.ndarray, demo_codes: np.ndarray) -> np.ndarray:
     return ((z[:, None, :] - codes[None, :, :]) ** 2).sum(-1).argmin(axis=1)
 
 
+def episode_constant_columns(arrays: ExpertArrays) -> tuple[int, ...]:
+    """The observation columns that are constant within every demonstration but not the same in
+    all of them: episode context (a goal drawn at reset, say) that the policy observes at every
+    step. ``encoder_constants = "hide"`` keeps them out of the encoder's windows, so that a code
+    describes how a demonstration behaves and not which episode it came from."""
+    s = arrays.states
+    if s.shape[0] == 0:
+        return ()
+    starts = arrays.step_offsets[:-1]
+    first = s[starts]                                            # (N, obs_dim) each demo's first row
+    owner = np.repeat(np.arange(arrays.num_trajectories), np.diff(arrays.step_offsets))
+    within = np.all(s == first[owner], axis=0)                   # constant inside every demonstration
+    between = np.any(first != first[:1], axis=0)                 # and not one value for all of them
+    return tuple(int(c) for c in np.flatnonzero(within & between))
+
+
 def build_expert_arrays(demos: ExpertSet, *, window: int, history: int) -> ExpertArrays:
     lengths = []
     states, actions = [], []

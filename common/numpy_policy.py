@@ -31,6 +31,8 @@ class NumpyActorModel:
         self.act_mean, self.act_std = weights["policy.act_norm.mean"], weights["policy.act_norm.std"]
         self.log_std = weights["policy.log_std"]
         self.std = np.exp(self.log_std)
+        mask = weights.get("encoder.obs_mask")      # columns the encoder does not see (0); absent: none
+        self.enc_mask = None if mask is None or np.all(mask == 1.0) else np.asarray(mask, dtype=np.float32)
 
     def encode(self, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = windows.shape[0]
@@ -39,6 +41,8 @@ class NumpyActorModel:
             return z, z.copy()
         w = windows.reshape(n, self.window, self.obs_dim + self.act_dim)
         obs = (w[..., : self.obs_dim] - self.obs_mean) / self.obs_std
+        if self.enc_mask is not None:
+            obs = obs * self.enc_mask
         act = (w[..., self.obs_dim:] - self.act_mean) / self.act_std
         h = _np_mlp(self.w, "encoder.net.", np.concatenate([obs, act], -1).reshape(n, -1).astype(np.float32))
         mu, logvar = h[:, : self.latent_dim], clamp_logvar(h[:, self.latent_dim:])

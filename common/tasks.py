@@ -70,7 +70,8 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
               summary="PointMaze (MuJoCo) with three corridors from start to goal; a waypoint expert per corridor",
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 60),
                         ("eval_samples", 120), ("window_weighting", "trajectories"), ("prior_episodes", 0.25),
-                        ("bootstrap_terminations", True), ("eval_every", 0)),
+                        ("bootstrap_terminations", True), ("eval_every", 0),
+                        ("encoder_constants", "hide")),
               why="The corrective term moves position histories; a Gymnasium observation is not one. The "
                   "middle route's demonstrations are half as long as the others, so with windows drawn alike "
                   "it had ~20 % of the windows and 19-23 % of the prior samples (seed 0; 31 % with "
@@ -78,7 +79,11 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "(|z| > 1.5: precision 0.54-0.59 against 0.77 below 1.5), which prior-coded episodes train. "
                   "Reaching the goal ends a PointMaze episode and GAIL's reward is positive at every step, so "
                   "failing samples came within 0.45-0.56 of the goal, stayed near it for 30-80 steps and left "
-                  "(seed 1); bootstrapping terminations takes that cost of ending away. "
+                  "(seed 1); bootstrapping terminations takes that cost of ending away. PointMaze draws the "
+                  "goal with noise at each reset and shows it in every observation; an encoder that read it gave "
+                  "each demonstration its own code, and from any other reset the policy drifted ~0.2 off the path "
+                  "(precision 0.67 against 1.00 from the code's own reset, seed 2), so the encoder hides such "
+                  "episode constants. "
                   "100 episodes a route record in ~10 s; 60 held-out episodes and 120 prior samples evaluate "
                   "in under a minute. A quick evaluation rolls out ~190 episodes in the simulator (19-23 s "
                   "beside another run, against 0.22 s an iteration): off by default."),
@@ -86,17 +91,18 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
               summary="three driving styles (aggressive, polite, cautious) in highway-env traffic; IDM + MOBIL "
                       "experts",
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 90),
-                        ("eval_samples", 120), ("eval_every", 0)),
+                        ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide")),
               why="The corrective term moves position histories; a Gymnasium observation is not one. 100 "
                   "episodes a style record in ~11 s; 30 held-out episodes a style give the 5th-95th percentile "
                   "ranges of the precision rule. A quick evaluation steps the simulator: off by default, as on "
-                  "maze3."),
+                  "maze3. The encoder hides episode constants, as on maze3 (highway-styles has none)."),
     TaskEntry(name="gym", module="gym", match="prefix",
               summary="any Gymnasium environment with a Box action, demonstrations from --demos (gym alone: the "
                       "environment the dataset records)",
-              defaults=(("corrective_coef", 0.0), ("eval_every", 0)),
+              defaults=(("corrective_coef", 0.0), ("eval_every", 0), ("encoder_constants", "hide")),
               why="The corrective term moves position histories; a Gymnasium observation is not one. A quick "
-                  "evaluation steps the simulator: off by default, as on maze3."),
+                  "evaluation steps the simulator: off by default, as on maze3. The encoder hides episode "
+                  "constants (a goal drawn at each reset, say), as on maze3."),
     TaskEntry(name="npz", module="npz", match="suffix",
               summary="a user's demonstration file: point trajectories in a box derived from the data"),
 )}

@@ -155,18 +155,36 @@ class Discriminator(nn.Module):
 
 
 class Encoder(nn.Module):
-    """q(z | window): a window is ``window`` consecutive (s, a) steps, flattened step-major."""
+    """q(z | window): a window is ``window`` consecutive (s, a) steps, flattened step-major.
 
-    def __init__(self, dims: Dims, obs_norm: Normalizer, act_norm: Normalizer) -> None:
+    ``hidden_columns``: observation columns the encoder does not see (each reads as its
+    normalized mean, 0), kept in the ``obs_mask`` buffer so that a checkpoint carries them; a
+    checkpoint from before the mask existed loads as seeing every column, as it was trained."""
+
+    def __init__(self, dims: Dims, obs_norm: Normalizer, act_norm: Normalizer,
+                 hidden_columns: tuple[int, ...] = ()) -> None:
         super().__init__()
         self.dims = dims
         self.obs_norm, self.act_norm = obs_norm, act_norm
         self.net = mlp(dims.window_dim, dims.hidden, 2 * dims.latent_dim)
+        mask = torch.ones(dims.obs_dim)
+        mask[list(hidden_columns)] = 0.0
+        self.register_buffer("obs_mask", mask)
+        self.hides = bool(hidden_columns)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        key = prefix + "obs_mask"
+        if key not in state_dict:       # saved before the mask existed: that encoder saw every column
+            state_dict[key] = torch.ones_like(self.obs_mask)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        self.hides = not bool(self.obs_mask.all())
 
     def forward(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         d = self.dims
         w = windows.view(windows.shape[0], d.window, d.obs_dim + d.act_dim)
         obs = self.obs_norm(w[..., : d.obs_dim])
+        if self.hides:
+            obs = obs * self.obs_mask
         act = self.act_norm(w[..., d.obs_dim:])
         h = self.net(torch.cat([obs, act], dim=-1).flatten(1))
         mu, logvar = h.chunk(2, dim=-1)
@@ -205,7 +223,7 @@ class Nets(nn.Module):
 
     def __init__(self, dims: Dims, *, obs_mean, obs_std, act_mean, act_std, log_std_init: float,
                  log_std_min: float, disc_kind: str, vail_dim: int, model: ModelSpec,
-                 gru_hidden: int = 128) -> None:
+                 gru_hidden: int = 128, encoder_hidden_columns: tuple[int, ...] = ()) -> None:
         super().__init__()
         self.dims = dims
         self.spec = model
@@ -214,7 +232,7 @@ class Nets(nn.Module):
         self.policy = Policy(dims, obs_norm, act_norm, log_std_init=log_std_init, log_std_min=log_std_min)
         self.value = ValueNet(dims, obs_norm)
         self.disc = Discriminator(dims, obs_norm, act_norm, kind=disc_kind, bottleneck=vail_dim)
-        self.encoder = Encoder(dims, obs_norm, act_norm)
+        self.encoder = Encoder(dims, obs_norm, act_norm, encoder_hidden_columns)
         extra = {"posterior": lambda: Encoder(dims, obs_norm, act_norm),
                  "traj_encoder": lambda: TrajectoryEncoder(dims, obs_norm, act_norm, gru_hidden)}
         for name in model.extra_nets:

@@ -10,7 +10,7 @@ import torch
 
 from common.config import TrainConfig
 from common.envs import KinematicSpec
-from common.expert_arrays import ExpertArrays
+from common.expert_arrays import ExpertArrays, episode_constant_columns
 from common.models import model_spec
 from learner.algo.adversarial import make_disc_objective
 from learner.algo.averaging import WeightAverage
@@ -25,7 +25,13 @@ def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> N
                 act_mean=expert.actions.mean(0), act_std=expert.actions.std(0),
                 log_std_init=cfg.log_std_init, log_std_min=cfg.log_std_min,
                 disc_kind=cfg.discriminator, vail_dim=cfg.vail_dim, model=model_spec(cfg.model),
-                gru_hidden=cfg.gru_hidden)
+                gru_hidden=cfg.gru_hidden, encoder_hidden_columns=encoder_hidden_columns(cfg, expert))
+
+
+def encoder_hidden_columns(cfg: TrainConfig, expert: ExpertArrays) -> tuple[int, ...]:
+    """The observation columns the encoder does not see: the episode constants under
+    ``encoder_constants = "hide"``, none under ``"keep"``."""
+    return episode_constant_columns(expert) if cfg.encoder_constants == "hide" else ()
 
 
 def _params(nets: Nets, names: Sequence[str]) -> list[torch.nn.Parameter]:

@@ -72,6 +72,12 @@ def progress_line(it: int, total: int, m: dict, sps: float) -> str:
     return " | ".join(parts)
 
 
+def _log_hidden_columns(encoder, log) -> None:
+    if encoder.hides:
+        cols = [int(c) for c in torch.nonzero(encoder.obs_mask == 0).flatten()]
+        log(f"encoder: hides observation column(s) {', '.join(map(str, cols))} (constant within every "
+            "demonstration: episode context; encoder_constants = 'hide')")
+
 @dataclass
 class TrainingSession:
     cfg: TrainConfig
@@ -136,6 +142,7 @@ class TrainingSession:
         log(f"run directory: {run_dir.resolve()}  (metrics: metrics.jsonl, checkpoints: checkpoints/)")
         log(f"task {cfg.env}: {task.train.num_trajectories} expert trajectories, {expert.num_windows} windows; "
             f"{cfg.actors} actors x {cfg.envs_per_actor} envs x {cfg.horizon} steps; runtime {runtime}")
+        _log_hidden_columns(s.state.nets.encoder, log)
         return s
 
     @property
