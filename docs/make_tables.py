@@ -52,8 +52,9 @@ TABLES = (
             "paper config, per-part evaluation streams (2026-12-18)"),
     ), ("s_mse", "r_mse", "precision", "min_share"), digits=4),
     Table("maze3", "maze3", (
-        Row("defaults, 3,000 iterations", "results_maze3.json", "landed_defaults_part_streams"),
-        Row("the same runs continued to 4,500 iterations", "results_maze3.json", "continued_to_4500_part_streams"),
+        Row("defaults, 3,000 iterations", "results_maze3.json", "encoder_hides_goal"),
+        Row("before: the encoder saw the goal (`encoder_constants = keep`), 3,000 iterations", "results_maze3.json",
+            "landed_defaults_part_streams"),
     ), ("s_mse", "r_mse", "precision", "success", "min_share")),
     Table("motion", "motion", (
         Row("the paper's configuration, one seed (`docs/paper.toml`; today's defaults not run yet)",

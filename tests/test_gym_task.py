@@ -69,6 +69,8 @@ def test_maze3_trains_and_reports_routes_success_and_positions(tmp_path, capsys)
     assert res["heldout_label_agreement"] == 1.0        # the route labeller agrees with the recorded routes
     assert res["precision_rule"] == "path distance <= 0.25" and 0 <= res["success"] <= 1
     assert res["reconstruction_starts"] == "recorded reset seeds"
+    # a held-out window's code rolled out: the share that keeps its recorded route (12 rollouts)
+    assert res["reconstruction_mode_agreement"] * 12 == pytest.approx(round(res["reconstruction_mode_agreement"] * 12))
     assert {"fig_prior_samples.png", "fig_heldout.png"} <= {Path(f).name for f in res["figures"]}
     pairs = res["interpolation_pairs"]      # every pair of routes, on progress (no task feature)
     assert [(p["from"], p["to"]) for p in pairs] == [("top", "middle"), ("top", "bottom"), ("middle", "bottom")]

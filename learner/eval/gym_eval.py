@@ -242,8 +242,8 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         result["r_mse"] = acc_r.mean()
         result["r_mse_x1e3"] = acc_r.mean() * 1e3
         result["reconstruction_success"] = float(rec.success.mean())
-        if judged is not None and held.modes is not None:      # does a held-out window's code keep its mode?
-            rec_labels, _ = judge_rollouts(info, rec, held, spec.max_steps)
+        rec_labels, _ = judge_rollouts(info, rec, held, spec.max_steps)
+        if rec_labels is not None and held.modes is not None:   # does a held-out window's code keep its mode?
             result["reconstruction_mode_agreement"] = float(np.mean(rec_labels == held.modes[traj]))
         result["reconstructions_per_trajectory"] = RECONSTRUCTIONS
         result["reconstruction_starts"] = "recorded reset seeds" if seeds is not None else "fresh resets"
