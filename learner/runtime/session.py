@@ -78,6 +78,7 @@ def _log_hidden_columns(encoder, log) -> None:
         log(f"encoder: hides observation column(s) {', '.join(map(str, cols))} (constant within every "
             "demonstration: episode context; encoder_constants = 'hide')")
 
+
 @dataclass
 class TrainingSession:
     cfg: TrainConfig
