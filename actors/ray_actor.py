@@ -19,16 +19,67 @@ SEND_HWM = 4            # messages queued per actor before send() blocks (backpr
 SEND_TIMEOUT_MS = 120_000
 
 
+class CoreGate:
+    """At most ``len(paths)`` holders at once among the processes of one machine: one exclusive
+    ``flock`` per path (the kernel lets go of a dead holder's lock). A holder takes the first free
+    lock, trying its own (``first``) first; when none is free it tries again every ``poll_s``
+    seconds, so a freed lock goes to whoever waits, not only to those whose own it is. Used as
+    ``with gate:``."""
+
+    def __init__(self, paths: list[str], first: int, poll_s: float = 0.003) -> None:
+        if not paths:
+            raise ValueError("CoreGate needs at least one lock file")
+        self.paths = list(paths)
+        self.first = first % len(self.paths)
+        self.poll_s = poll_s
+        self._fds: list[int] = []
+        self._held: int | None = None
+
+    def _try(self) -> bool:
+        import fcntl
+        n = len(self._fds)
+        for k in range(n):
+            fd = self._fds[(self.first + k) % n]
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                continue
+            self._held = fd
+            return True
+        return False
+
+    def __enter__(self) -> "CoreGate":
+        if not self._fds:
+            self._fds = [os.open(p, os.O_RDWR | os.O_CREAT, 0o600) for p in self.paths]
+        while not self._try():
+            time.sleep(self.poll_s)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import fcntl
+        if self._held is not None:
+            fcntl.flock(self._held, fcntl.LOCK_UN)
+            self._held = None
+
+    def close(self) -> None:
+        for fd in self._fds:
+            os.close(fd)
+        self._fds = []
+
+
 class RolloutActor:
-    """Plain class; :func:`remote_actor_class` turns it into a Ray actor."""
+    """Plain class; :func:`remote_actor_class` turns it into a Ray actor. With ``gate`` (lock
+    files, one per core: local mode), the environment steps only while the actor holds one, so
+    that no more actors step at once than there are cores."""
 
     def __init__(self, *, actor_index: int, endpoint: str, spec=None, expert=None, num_envs: int, latent_dim: int,
                  seed: int, rules: EpisodeRules = EpisodeRules(), curve: dict | None = None,
-                 nice: int = 0) -> None:
+                 nice: int = 0, gate: list[str] | None = None) -> None:
         import zmq
         if nice:
             os.nice(nice)
         self.actor_index = actor_index
+        self._gate = CoreGate(gate, actor_index) if gate else None
         self._worker_args = dict(num_envs=num_envs, latent_dim=latent_dim, actor_index=actor_index, seed=seed,
                                  rules=rules)
         self.worker = None if spec is None else RolloutWorker(spec=spec, expert=expert, **self._worker_args)
@@ -69,7 +120,11 @@ class RolloutActor:
             self._version = version
         if seed_words is not None:
             self.worker.reseed(seed_words)
-        r = self.worker.rollout(horizon)
+        if self._gate is None:
+            r = self.worker.rollout(horizon)
+        else:
+            with self._gate:
+                r = self.worker.rollout(horizon)
         msg = encode_rollout(r)
         self._sock.send(msg, copy=False)
         return {"actor": self.actor_index, "version": version, "steps": r.num_steps, "bytes": len(msg),
@@ -80,6 +135,8 @@ class RolloutActor:
 
     def close(self) -> None:
         self._sock.close(linger=0)
+        if self._gate is not None:
+            self._gate.close()
 
 
 def remote_actor_class(*, num_cpus: float, max_restarts: int):

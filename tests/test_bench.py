@@ -42,3 +42,23 @@ def test_env_alone_steps_random_actions_in_the_bounds_or_zeros_as_the_task_asks(
         else:
             assert np.all(np.abs(acts[:, 0]) <= 1) and np.all(np.abs(acts[:, 1]) <= 2)
             assert acts[:, 1].std() > 0.5          # spread over the wider axis's bounds
+
+
+def test_shares_of_the_environment_alone_on_all_cores_and_on_the_actors_cores():
+    from learner.tools.bench import cores_by_role, env_alone_shares
+    runs = {"a": {"env_steps_per_s": 800.0, "cores": {"learner": 0.4, "actors": 1.5, "ray_runtime": 0.1}},
+            "b": {"env_steps_per_s": 900.0, "env_alone_before": 1000.0, "env_alone_after": 1400.0}}
+    whole, on_actors = env_alone_shares(runs, 1000.0, 2)
+    assert whole == {"a": 0.8, "b": 900.0 / 1200.0}        # b: against the mean of its bracket
+    # a's actors got 2 - 0.4 = 1.6 cores, where the environment alone steps 1000 / 2 * 1.6 = 800
+    assert on_actors == {"a": 1.0}
+    before = {1: (10.0, "learner"), 2: (5.0, "actors"), 3: (1.0, "ray_runtime")}
+    after = {1: (11.0, "learner"), 2: (8.0, "actors"), 3: (1.5, "ray_runtime"), 4: (1.0, "actors")}
+    assert cores_by_role(before, after, 2.0) == {"learner": 0.5, "actors": 2.0, "ray_runtime": 0.25}
+
+
+def test_the_driver_is_the_learner_and_ray_workers_are_actors():
+    from learner.tools.bench import cpu_role
+    assert cpu_role(7, 7, "python -m learner.tools.cli bench") == "learner"
+    assert cpu_role(8, 7, "ray::RolloutActor.rollout") == "actors"
+    assert cpu_role(9, 7, "/x/ray/raylet --raylet_socket_name=...") == "ray_runtime"

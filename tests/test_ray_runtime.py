@@ -158,11 +158,15 @@ def test_malformed_messages_are_rejected_and_counted(ray_cluster, tmp_path):
 def test_mode_is_reproducible(ray_cluster, tmp_path, mode):
     from learner.data.checkpoint import load_latest
     from learner.runtime.ray_service import train_ray
-    states, lags = [], []
-    for name in ("a", "b"):
-        train_ray(tiny(iterations=3, mode=mode), tmp_path / name, log=lambda s: None,
+    states, lags, gates = [], [], []
+    # the second run without the core gate: when actors step changes nothing that they return
+    for name, gate in (("a", True), ("b", False)):
+        train_ray(tiny(iterations=3, mode=mode, actor_gate=gate), tmp_path / name, log=lambda s: None,
+                  on_ready=lambda info: gates.append(info["fleet"].gate),
                   on_iteration=lambda it, m: lags.append(m["policy/lag"]))
         states.append(load_latest(tmp_path / name)[1]["learner"]["nets"])
+    assert len(gates[0]) == 2 and all(p.endswith(f"core{k}") for k, p in enumerate(gates[0])) and gates[1] is None
+    assert not Path(gates[0][0]).parent.exists()      # the gate's directory goes with the run
     assert states[0].keys() == states[1].keys()
     for k in states[0]:
         assert torch.equal(states[0][k], states[1][k]), k

@@ -20,7 +20,7 @@ class Fleet:
     """The rollout actors, their in-flight calls and their failures."""
 
     def __init__(self, cfg: TrainConfig, *, spec, expert, endpoint: str, tel: Telemetry, log,
-                 curve=None) -> None:
+                 curve=None, gate: list[str] | None = None) -> None:
         import ray
         from actors.ray_actor import remote_actor_class
         self.ray, self.cfg, self.log, self.tel = ray, cfg, log, tel
@@ -28,6 +28,7 @@ class Fleet:
         self.task_ref = ray.put({"spec": spec, "expert": expert})   # alive for the whole run (actor restarts)
         self.endpoint = endpoint
         self.curve = curve
+        self.gate = gate
         self.handles = [self._new(i) for i in range(cfg.actors)]
         self.inflight: dict = {}          # ObjectRef -> (actor, submitted_at)
         self.restarts = 0
@@ -43,7 +44,7 @@ class Fleet:
             actor_index=i, endpoint=self.endpoint,
             num_envs=self.cfg.envs_per_actor, latent_dim=self.cfg.latent_dim, seed=self.cfg.seed,
             rules=EpisodeRules.from_config(self.cfg),
-            curve=self.curve(i) if self.curve else None, nice=self.cfg.actor_nice)
+            curve=self.curve(i) if self.curve else None, nice=self.cfg.actor_nice, gate=self.gate)
 
     def submit(self, i: int, weights_ref, version: int, seed_words) -> None:
         ref = self.handles[i].rollout.remote(weights_ref, version, self.cfg.horizon, seed_words, [self.task_ref])

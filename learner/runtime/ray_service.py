@@ -109,6 +109,7 @@ class RayRunner:
         self.on_iteration = on_iteration
         self.pending: deque = deque()       # accepted rollouts not yet used (async)
         self.next_round: Round | None = None  # the round the actors are rolling out (pipelined)
+        self.early: dict = {}                 # rollouts of the next round that came in before this one
         self.seed_words = partial(derive_seed_words, s.cfg.seed)
         self._batch_size = 0
 
@@ -138,14 +139,19 @@ class RayRunner:
 
     def _pipelined(self, it: int, now: Round, stop) -> list | None:
         """Gather the round in flight (the first iteration of a process starts one with the current
-        weights, index it-1), then start the next one with the current weights, index it."""
+        weights, index it-1) while each actor that is done starts the next one, with the current
+        weights, index it. In the first iteration both rounds have the same version, so the next
+        one starts only once the first is in (their rollouts could not be told apart)."""
         if self.next_round is None:
             self.next_round = Round(now.weights_ref, now.version, it - 1)
             submit_round(self.fleet, self.next_round, self.cfg, self.seed_words)
-        batch = gather_round(self.fleet, self.stream, self.next_round, self.cfg, stop, self.seed_words)
+        then = now if now.version != self.next_round.version else None
+        batch = gather_round(self.fleet, self.stream, self.next_round, self.cfg, stop, self.seed_words,
+                             then=then, early=self.early)
         if batch is not None:
             self.next_round = now
-            submit_round(self.fleet, now, self.cfg, self.seed_words)
+            if then is None:
+                submit_round(self.fleet, now, self.cfg, self.seed_words)
         return batch
 
     def recorded(self, it: int, metrics: dict) -> None:
@@ -159,6 +165,14 @@ class RayRunner:
 
     def checkpointed(self, it: int) -> None:
         self.tel.last_checkpoint.set(time.time())
+
+
+def _core_gate(stack: ExitStack, cores: int) -> list[str]:
+    """Local mode's gate (``actor_gate``): one lock file per core in a directory of its own,
+    removed when the run ends."""
+    import tempfile
+    d = stack.enter_context(tempfile.TemporaryDirectory(prefix="mmgail-gate-"))
+    return [str(Path(d) / f"core{k}") for k in range(cores)]
 
 
 def _serve_metrics(tel: Telemetry, cfg: TrainConfig, log) -> int | None:
@@ -223,8 +237,9 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
         stream = stack.enter_context(TrajectoryStream(
             wire=wire, bind_address=cfg.bind_address, curve=curve, hwm=4 * cfg.actors, host=_advertised_host(cfg),
             on_reject=lambda reason: tel.rejected.labels(reason=reason).inc()))
+        gate = None if cluster or not cfg.actor_gate else _core_gate(stack, cfg.ray_num_cpus)
         fleet = Fleet(cfg, spec=spec, expert=s.expert, endpoint=stream.endpoint, tel=tel, log=log,
-                      curve=stream.client_keys if curve else None)
+                      curve=stream.client_keys if curve else None, gate=gate)
         stack.callback(fleet.shutdown)
         tel.actors_alive.set(fleet.alive())
         log(f"{cfg.actors} rollout actors streaming to {stream.endpoint}"

@@ -184,21 +184,46 @@ def submit_round(fleet, rnd: Round, cfg: TrainConfig, seed_words: Callable[[int,
 
 
 def gather_round(fleet, stream: TrajectoryStream, rnd: Round, cfg: TrainConfig, stop,
-                 seed_words: Callable[[int, int], list[int]]) -> list[Rollout] | None:
+                 seed_words: Callable[[int, int], list[int]], *, then: Round | None = None,
+                 early: dict[int, Rollout] | None = None) -> list[Rollout] | None:
     """Wait for one valid rollout of ``rnd.version`` from every actor (re-asking actors whose call
     failed, with the same weights and seed); return them in actor order. Another version, or a
-    second message from an actor, is counted as stale. None if a stop request came first."""
-    got: dict[int, Rollout] = {}
+    second message from an actor, is counted as stale. None if a stop request came first.
+
+    With ``then`` (pipelined mode: the next round, of a newer version), each actor is given its
+    part of ``then`` as soon as its rollout of ``rnd`` is in, so that no core waits for the
+    round's slowest actor. A rollout of ``then`` that arrives before ``rnd`` is complete is kept
+    in ``early`` (a dict carried to the next call), and the next call starts from it. What an
+    actor returns does not depend on when it is asked, so the data are the same either way."""
+    early = {} if early is None else early
+    got: dict[int, Rollout] = {a: r for a, r in early.items() if r.version == rnd.version}
+    early.clear()
+    launched: set[int] = set()
+
+    def arrived(i: int) -> None:
+        if then is not None:
+            fleet.submit(i, then.weights_ref, then.version, seed_words(then.index, i))
+            launched.add(i)
+
+    for i in sorted(got):
+        arrived(i)
+    newest = rnd.version if then is None else then.version
     while len(got) < cfg.actors and not stop.set:
-        for r in stream.receive(50, current_version=rnd.version):
+        for r in stream.receive(50, current_version=newest):
+            if then is not None and r.version == then.version and r.actor in launched and r.actor not in early:
+                early[r.actor] = r
+                continue
             if r.version != rnd.version or r.actor in got:
                 stream.reject("stale")
                 continue
             got[r.actor] = r
+            arrived(r.actor)
         _, failed = fleet.poll()
         for i in failed:
             if i not in got:
                 fleet.submit(i, rnd.weights_ref, rnd.version, seed_words(rnd.index, i))
+            elif i in launched and i not in early and not fleet.busy(i):   # its call of ``then`` failed
+                arrived(i)
     if len(got) < cfg.actors:
         return None
     fleet.poll()

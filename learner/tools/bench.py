@@ -10,8 +10,15 @@
 - ``e2e``: end-to-end env steps/s of the Ray runtime in local mode, sync, pipelined and async, for each actor
   count, plus the peak RSS of the whole process tree (learner, raylet, GCS, actors), and per run
   whether the learner or the environment was the bottleneck. On a Gymnasium task also
-  ``env_alone``: the environment alone, random actions, in 1 process and in ``ray_num_cpus``
-  processes at once (the cores the actors get), and each run's share of the latter.
+  ``env_alone``: the environment alone in 1 process and in ``ray_num_cpus`` processes at once, and
+  each run's share of the latter. Each run also says how many cores its processes used
+  (``cores``: the learner, the actors, Ray's own daemons, from /proc over the measured
+  iterations), and so its share of what the environment alone steps on the cores the actors
+  get: the machine's cores less the learner's (``share_on_actor_cores``). The environment alone
+  is measured before and after each run, and a run's share is against the mean of the two (the
+  machine's speed drifts from minute to minute). ``--rounds R`` repeats
+  the end-to-end runs and the environment alone R times in turns, so that a slow minute of the
+  machine falls on both sides of a ratio; the summary gives each ratio's median and worst round.
 """
 
 from __future__ import annotations
@@ -26,29 +33,80 @@ from pathlib import Path
 from common.config import TrainConfig
 
 
-def _tree_rss_bytes(root_pid: int) -> int:
-    """RSS summed over ``root_pid`` and all its descendants (Linux /proc)."""
-    children: dict[int, list[int]] = {}
-    rss: dict[int, int] = {}
-    page = os.sysconf("SC_PAGE_SIZE")
+def _proc_stats() -> dict[int, list[str]]:
+    """Every process's /proc/PID/stat fields after the command name (Linux)."""
+    out: dict[int, list[str]] = {}
     for d in os.listdir("/proc"):
         if not d.isdigit():
             continue
         try:
             with open(f"/proc/{d}/stat") as fh:
-                fields = fh.read().rsplit(")", 1)[1].split()
-            ppid = int(fields[1])
-            with open(f"/proc/{d}/statm") as fh:
-                rss[int(d)] = int(fh.read().split()[1]) * page
-        except (OSError, IndexError, ValueError):
+                out[int(d)] = fh.read().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
             continue
-        children.setdefault(ppid, []).append(int(d))
-    total, stack = 0, [root_pid]
+    return out
+
+
+def _descendants(root_pid: int, stats: dict[int, list[str]]) -> list[int]:
+    """``root_pid`` and all its descendants that ``stats`` holds."""
+    children: dict[int, list[int]] = {}
+    for pid, fields in stats.items():
+        children.setdefault(int(fields[1]), []).append(pid)
+    out, stack = [], [root_pid]
     while stack:
         p = stack.pop()
-        total += rss.get(p, 0)
+        if p in stats:
+            out.append(p)
         stack.extend(children.get(p, []))
+    return out
+
+
+def _tree_rss_bytes(root_pid: int) -> int:
+    """RSS summed over ``root_pid`` and all its descendants (Linux /proc)."""
+    page = os.sysconf("SC_PAGE_SIZE")
+    total = 0
+    for pid in _descendants(root_pid, _proc_stats()):
+        try:
+            with open(f"/proc/{pid}/statm") as fh:
+                total += int(fh.read().split()[1]) * page
+        except (OSError, IndexError, ValueError):
+            continue
     return total
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return fh.read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def cpu_role(pid: int, root_pid: int, cmdline: str) -> str:
+    """Which part of a local-mode run a process is: the driver is the learner, Ray's worker
+    processes (``ray::...`` in their command line) are the actors, the rest is Ray's runtime."""
+    if pid == root_pid:
+        return "learner"
+    return "actors" if cmdline.startswith("ray::") else "ray_runtime"
+
+
+def tree_cpu_seconds(root_pid: int) -> dict[int, tuple[float, str]]:
+    """CPU seconds (user + system, Linux /proc) of ``root_pid`` and each of its descendants, with
+    each process's role (``cpu_role``)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    stats = _proc_stats()
+    return {p: ((int(stats[p][11]) + int(stats[p][12])) / tick, cpu_role(p, root_pid, _cmdline(p)))
+            for p in _descendants(root_pid, stats)}
+
+
+def cores_by_role(before: dict[int, tuple[float, str]], after: dict[int, tuple[float, str]],
+                  wall_s: float) -> dict[str, float]:
+    """Cores each role used between two ``tree_cpu_seconds`` snapshots ``wall_s`` apart. A process
+    that started in between counts from zero; one that ended in between is not seen."""
+    used = {"learner": 0.0, "actors": 0.0, "ray_runtime": 0.0}
+    for pid, (sec, role) in after.items():
+        used[role] += sec - before.get(pid, (0.0, role))[0]
+    return {k: v / wall_s for k, v in used.items()}
 
 
 class PeakRss:
@@ -230,11 +288,17 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
             "note": "single process, policy+value PPO only (no discriminator/encoder), reward 0"}
 
 
-def _env_alone_worker(spec, num_envs: int, seconds: float, seed: int, out, actions: str = "random") -> None:
+def _env_alone_worker(spec, num_envs: int, seconds: float, seed: int, out, actions: str = "random",
+                      start=None) -> None:
+    """Step ``spec``'s environment for ``seconds`` and put the rate on ``out``. With ``start`` (a
+    barrier), the clock starts only when every process has built its environment, so that no
+    process's window overlaps another's start-up."""
     import numpy as np
     rng = np.random.default_rng(seed)
     env = spec.make_vec_env(num_envs, rng)
     low, high = np.asarray(spec.act_low), np.asarray(spec.act_high)
+    if start is not None:
+        start.wait()
     steps, t0 = 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
         a = rng.uniform(low, high, size=(num_envs, len(low))) if actions == "random" else \
@@ -253,8 +317,8 @@ def bench_env_alone(cfg: TrainConfig, spec, seconds: float, processes: int, acti
     once, so that resets would dominate: the task module's ``ENV_ALONE_ACTIONS`` says which)."""
     import multiprocessing as mp
     ctx = mp.get_context("spawn")
-    q = ctx.Queue()
-    procs = [ctx.Process(target=_env_alone_worker, args=(spec, cfg.envs_per_actor, seconds, i, q, actions))
+    q, start = ctx.Queue(), ctx.Barrier(processes)
+    procs = [ctx.Process(target=_env_alone_worker, args=(spec, cfg.envs_per_actor, seconds, i, q, actions, start))
              for i in range(processes)]
     for p in procs:
         p.start()
@@ -266,11 +330,15 @@ def bench_env_alone(cfg: TrainConfig, spec, seconds: float, processes: int, acti
 
 
 def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path, *,
-              modes: tuple[str, ...] = ("sync", "pipelined", "async"), envs: list[int] | None = None) -> dict:
+              modes: tuple[str, ...] = ("sync", "pipelined", "async"), envs: list[int] | None = None,
+              alone=None) -> dict:
     """End-to-end env steps/s of the Ray runtime in local mode for each mode and actor count (and
     envs per actor), with where an iteration's time goes (learner update vs waiting for rollouts)
     and the peak RSS of the whole process tree. The learner's steps are compiled as in a long
-    training run (``compile``), the compile falling in the warm-up iterations."""
+    training run (``compile``), the compile falling in the warm-up iterations. With ``alone`` (a
+    function: the environment alone's steps/s on all cores), it is measured before the first run
+    and after each, and each run carries the two that bracket it (``env_alone_before``/``_after``),
+    so that its share is taken against the machine's speed of the same minutes."""
     from learner.algo.fused import should_compile
     from learner.runtime.ray_service import connect_ray, train_ray
     started = connect_ray(cfg, None, log=lambda m: None)   # sets Ray's environment before importing it
@@ -278,6 +346,7 @@ def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_ro
     out: dict = {"runs": {}}
     compile_setting = "on" if should_compile(cfg.compile, cfg.iterations) else "off"
     try:
+        last = alone() if alone else None
         with PeakRss() as peak:
             for mode in modes:
                 for n in actor_counts:
@@ -286,7 +355,10 @@ def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_ro
                         c = cfg.replace(mode=mode, actors=n, envs_per_actor=e, horizon=horizon, iterations=iterations,
                                         metrics_port=-1, checkpoint_every=10**9, log_every=10**9,
                                         compile=compile_setting, minibatch=min(cfg.minibatch, n * e * horizon))
-                        out["runs"][f"{mode}_{n}x{e}"] = _e2e_run(c, run_root / f"{mode}-{n}x{e}", train_ray)
+                        r = out["runs"][f"{mode}_{n}x{e}"] = _e2e_run(c, run_root / f"{mode}-{n}x{e}", train_ray)
+                        if alone:
+                            r["env_alone_before"], last = last, alone()
+                            r["env_alone_after"] = last
         out["peak_rss_bytes"] = peak.peak
         out["peak_rss_gib"] = peak.peak / 2**30
     finally:
@@ -306,27 +378,73 @@ def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_ro
 def _e2e_run(c: TrainConfig, run_dir: Path, train_ray) -> dict:
     """One run: env steps/s over the iterations after the first 2 (warm-up, compile), and the
     mean update and rollout-wait seconds per iteration."""
-    t: dict = {"upd": [], "wait": []}
+    t: dict = {"upd": [], "wait": [], "ep_len": []}
+    me = os.getpid()
 
     def on_it(it, m):
         if it == 2:
-            t["t0"], t["s0"] = time.perf_counter(), m["env_steps"]
+            t["t0"], t["s0"], t["cpu0"] = time.perf_counter(), m["env_steps"], tree_cpu_seconds(me)
         elif it > 2:
             t["upd"].append(m["time/update_s"])
             t["wait"].append(m["time/rollout_s"])
+            if "rollout/episode_length" in m:
+                t["ep_len"].append(m["rollout/episode_length"])
+            t["cpu1"] = tree_cpu_seconds(me)
         t["t1"], t["s1"] = time.perf_counter(), m["env_steps"]
 
     train_ray(c, run_dir, log=lambda m: None, on_iteration=on_it)
     dt = t["t1"] - t["t0"]
     iters = max(1, len(t["upd"]))
-    return {"env_steps_per_s": (t["s1"] - t["s0"]) / dt, "iteration_s": dt / iters,
-            "update_s": sum(t["upd"]) / iters, "rollout_wait_s": sum(t["wait"]) / iters,
-            "steps_per_update": c.batch_size, "horizon": c.horizon}
+    out = {"env_steps_per_s": (t["s1"] - t["s0"]) / dt, "iteration_s": dt / iters,
+           "update_s": sum(t["upd"]) / iters, "rollout_wait_s": sum(t["wait"]) / iters,
+           "steps_per_update": c.batch_size, "horizon": c.horizon}
+    if "cpu1" in t:
+        out["cores"] = cores_by_role(t["cpu0"], t["cpu1"], dt)
+    if t["ep_len"]:
+        out["episode_length"] = sum(t["ep_len"]) / len(t["ep_len"])
+    return out
+
+
+def env_alone_shares(runs: dict, alone_steps_per_s: float, cpus: int) -> tuple[dict, dict]:
+    """Each end-to-end run's share of the environment alone on all ``cpus`` cores, and on the cores
+    its actors got (``cpus`` less the learner's measured cores; the environment alone scales with
+    cores, so its rate there is the rate on all cores / ``cpus`` per core). The environment alone
+    is the mean of the two measurements that bracket the run where it has them, else
+    ``alone_steps_per_s``."""
+    whole, on_actor_cores = {}, {}
+    for k, r in runs.items():
+        ref = 0.5 * (r["env_alone_before"] + r["env_alone_after"]) if "env_alone_before" in r else alone_steps_per_s
+        whole[k] = r["env_steps_per_s"] / ref
+        if "cores" in r:
+            actor_cores = max(1e-9, cpus - r["cores"]["learner"])
+            on_actor_cores[k] = r["env_steps_per_s"] / (ref / cpus * actor_cores)
+    return whole, on_actor_cores
+
+
+def _median(xs: list[float]) -> float:
+    ys = sorted(xs)
+    n = len(ys)
+    return ys[n // 2] if n % 2 else 0.5 * (ys[n // 2 - 1] + ys[n // 2])
+
+
+def _gym_round(cfg: TrainConfig, spec, actions: str, seconds: float, actor_counts, iterations, run_root: Path,
+               modes, envs) -> dict:
+    """One round on a simulator task: the environment alone on all cores before the first
+    end-to-end run and after each, then alone in 1 process and on all cores once more."""
+    def bracket() -> float:
+        return bench_env_alone(cfg, spec, seconds, cfg.ray_num_cpus, actions)["steps_per_s"]
+
+    e2e = bench_e2e(cfg, actor_counts, iterations, run_root, modes=modes, envs=envs, alone=bracket)
+    alone = {n: bench_env_alone(cfg, spec, seconds, n, actions) for n in sorted({1, cfg.ray_num_cpus})}
+    whole, on_actor = env_alone_shares(e2e["runs"], alone[cfg.ray_num_cpus]["steps_per_s"], cfg.ray_num_cpus)
+    e2e["share_of_env_alone"] = whole
+    e2e["share_on_actor_cores"] = on_actor
+    return {"e2e": e2e, "env_alone": alone}
 
 
 def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts: list[int], iterations: int,
               run_root: Path, modes: tuple[str, ...] = ("sync", "pipelined", "async"),
-              envs: list[int] | None = None) -> dict:
+              envs: list[int] | None = None, rounds: int = 1) -> dict:
     result: dict = {"machine": {"cpus": os.cpu_count()}, "config": {
         "env": cfg.env, "actors": cfg.actors, "envs_per_actor": cfg.envs_per_actor, "horizon": cfg.horizon,
         "epochs": cfg.epochs, "minibatch": cfg.minibatch}}
@@ -339,15 +457,23 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
     if "ppo" in what:
         result["ppo"] = bench_ppo(cfg, seconds)
     if "e2e" in what:
-        result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root, modes=modes, envs=envs)
         from learner.data.task import load_task, task_module
         spec = load_task(cfg, log=lambda m: None).spec
-        if getattr(spec, "kind", "") == "gymnasium":     # a simulator: beside it alone on the same cores
-            actions = getattr(task_module(cfg.env), "ENV_ALONE_ACTIONS", "random")
-            alone = {n: bench_env_alone(cfg, spec, seconds, n, actions) for n in sorted({1, cfg.ray_num_cpus})}
-            result["env_alone"] = alone
-            cores = alone[cfg.ray_num_cpus]["steps_per_s"]
-            result["e2e"]["share_of_env_alone"] = {k: r["env_steps_per_s"] / cores for k, r in result["e2e"]["runs"].items()}
+        if getattr(spec, "kind", "") != "gymnasium":
+            result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root, modes=modes, envs=envs)
+            return result
+        # a simulator: beside the environment alone on the same cores, in turns
+        actions = getattr(task_module(cfg.env), "ENV_ALONE_ACTIONS", "random")
+        done = [_gym_round(cfg, spec, actions, seconds, actor_counts, iterations, run_root / f"round{r}", modes,
+                           envs) for r in range(rounds)]
+        result.update(done[0])
+        if rounds > 1:
+            result["rounds"] = done
+            result["summary"] = {
+                key: {k: {"median": _median([d["e2e"][key][k] for d in done]),
+                          "worst": min(d["e2e"][key][k] for d in done),
+                          "best": max(d["e2e"][key][k] for d in done)} for k in done[0]["e2e"][key]}
+                for key in ("share_of_env_alone", "share_on_actor_cores")}
     return result
 
 
@@ -359,7 +485,8 @@ def main_bench(args) -> int:
         res = run_bench(what, cfg, seconds=args.seconds, actor_counts=[int(a) for a in args.actors.split(",")],
                         iterations=args.iterations, run_root=Path(tmp),
                         modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
-                        envs=[int(e) for e in args.envs.split(",")] if args.envs else None)
+                        envs=[int(e) for e in args.envs.split(",")] if args.envs else None,
+                        rounds=args.rounds)
     print(json.dumps(res, indent=2))
     return 0
 

@@ -62,6 +62,12 @@ def _positive(flag: str, value: int | None) -> None:
         raise UserError(f"{flag} {value}: must be >= 1")
 
 
+def cmd_bench(args) -> int:
+    _positive("--rounds", args.rounds)
+    from learner.tools.bench import main_bench
+    return main_bench(args)
+
+
 def cmd_train(args) -> int:
     if args.resume:
         conflicting = [flag for flag, given in (("--config", args.config), ("--env", args.env), ("--seed", args.seed),
@@ -341,8 +347,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--modes", default="sync,pipelined,async", help="runtime modes of the end-to-end runs")
     b.add_argument("--envs", help="envs per actor to try in the end-to-end runs, e.g. 1,2,4 (default: the "
                    "config's); the horizon shrinks so that every run has the same steps per update")
+    b.add_argument("--rounds", type=int, default=1, help="on a simulator task: repeat the end-to-end "
+                   "runs and the environment alone this many times, in turns, and summarise the ratios")
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    b.set_defaults(func=lambda a: __import__("learner.tools.bench", fromlist=["main_bench"]).main_bench(a))
+    b.set_defaults(func=cmd_bench)
 
     r = sub.add_parser("reproduce", help="train and evaluate every model of the paper's comparison; tables")
     r.add_argument("--env", default=DEFAULT_TASK, help=describe_choices())
