@@ -22,21 +22,21 @@ SEND_TIMEOUT_MS = 120_000
 class CoreGate:
     """At most ``len(paths)`` holders at once among the processes of one machine: one exclusive
     ``flock`` per path (the kernel lets go of a dead holder's lock). A holder takes the first free
-    lock, trying its own (``first``) first; when none is free it tries again every ``poll_s``
-    seconds, so a freed lock goes to whoever waits, not only to those whose own it is. Used as
+    lock, trying its own (``first``) first, or waits for its own when none is free. Used as
     ``with gate:``."""
 
-    def __init__(self, paths: list[str], first: int, poll_s: float = 0.003) -> None:
+    def __init__(self, paths: list[str], first: int) -> None:
         if not paths:
             raise ValueError("CoreGate needs at least one lock file")
         self.paths = list(paths)
         self.first = first % len(self.paths)
-        self.poll_s = poll_s
         self._fds: list[int] = []
         self._held: int | None = None
 
-    def _try(self) -> bool:
+    def __enter__(self) -> "CoreGate":
         import fcntl
+        if not self._fds:
+            self._fds = [os.open(p, os.O_RDWR | os.O_CREAT, 0o600) for p in self.paths]
         n = len(self._fds)
         for k in range(n):
             fd = self._fds[(self.first + k) % n]
@@ -45,14 +45,9 @@ class CoreGate:
             except BlockingIOError:
                 continue
             self._held = fd
-            return True
-        return False
-
-    def __enter__(self) -> "CoreGate":
-        if not self._fds:
-            self._fds = [os.open(p, os.O_RDWR | os.O_CREAT, 0o600) for p in self.paths]
-        while not self._try():
-            time.sleep(self.poll_s)
+            return self
+        fcntl.flock(self._fds[self.first], fcntl.LOCK_EX)
+        self._held = self._fds[self.first]
         return self
 
     def __exit__(self, *exc) -> None:

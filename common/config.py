@@ -297,10 +297,11 @@ class TrainConfig:
     actor_nice: int = _f(5, "Scheduling niceness added to each rollout actor process (0 = none). Where actors "
                          "share cores with the learner, the learner is the bottleneck; a lower priority for the "
                          "actors keeps it from waiting on them.", lo=0, hi=19, area="runtime")
-    actor_gate: bool = _f(True, "Local mode: at most ray_num_cpus actors step their environments at once (one "
-                          "file lock per core; the others wait their turn). Eight actors time-sharing two cores "
-                          "step a simulator ~15 % slower than two would (measured on highway-styles). No effect "
-                          "on a cluster.", area="runtime")
+    actor_gate: bool = _f(False, "Local mode: at most ray_num_cpus actors step their environments at once (one "
+                          "file lock per core; the others wait their turn). On by default on the simulator tasks "
+                          "(maze3, highway-styles, gym:), where eight actors time-sharing two cores step ~15 % "
+                          "slower than two; off where the learner is the bottleneck (on circle it halved the "
+                          "env steps/s beside other runs). No effect on a cluster.", area="runtime")
     ray_num_cpus: int = _f(2, "CPUs of the single-node Ray that local mode starts.", lo=1, hi=4096, area="runtime")
     ray_object_store_mb: int = _f(0, "Object store (MiB) of the single-node Ray that local mode starts; 0 = sized "
                                   "to the task (3 x its expert arrays + 64, at least 128).", lo=0, hi=1 << 20,

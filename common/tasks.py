@@ -55,6 +55,10 @@ class TaskEntry:
         return {"name": self.name, "prefix": f"{self.name}[:ID]", "suffix": f"PATH.{self.name}"}[self.match]
 
 
+_GATE_WHY = ("The simulator is the bottleneck, and eight actor processes time-sharing two cores step it 12-15 % "
+             "slower than two; the core gate lets no more actors step at once than there are cores "
+             "(docs/highway_2026-12-17.md, 2026-12-20).")
+
 REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
     TaskEntry(name="circle", module="circle", summary="three circles through the origin (the paper's 2-D task)"),
     TaskEntry(name="traffic", module="traffic", summary="a point that turns left, goes straight or turns right",
@@ -71,7 +75,7 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 60),
                         ("eval_samples", 120), ("window_weighting", "trajectories"), ("prior_episodes", 0.25),
                         ("bootstrap_terminations", True), ("eval_every", 0),
-                        ("encoder_constants", "hide")),
+                        ("encoder_constants", "hide"), ("actor_gate", True)),
               why="The corrective term moves position histories; a Gymnasium observation is not one. The "
                   "middle route's demonstrations are half as long as the others, so with windows drawn alike "
                   "it had ~20 % of the windows and 19-23 % of the prior samples (seed 0; 31 % with "
@@ -86,23 +90,25 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "episode constants. "
                   "100 episodes a route record in ~10 s; 60 held-out episodes and 120 prior samples evaluate "
                   "in under a minute. A quick evaluation rolls out ~190 episodes in the simulator (19-23 s "
-                  "beside another run, against 0.22 s an iteration): off by default."),
+                  "beside another run, against 0.22 s an iteration): off by default. " + _GATE_WHY),
     TaskEntry(name="highway-styles", module="highway_styles",
               summary="three driving styles (aggressive, polite, cautious) in highway-env traffic; IDM + MOBIL "
                       "experts",
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 90),
-                        ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide")),
+                        ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide"),
+                        ("actor_gate", True)),
               why="The corrective term moves position histories; a Gymnasium observation is not one. 100 "
                   "episodes a style record in ~11 s; 30 held-out episodes a style give the 5th-95th percentile "
                   "ranges of the precision rule. A quick evaluation steps the simulator: off by default, as on "
-                  "maze3. The encoder hides episode constants, as on maze3 (highway-styles has none)."),
+                  "maze3. The encoder hides episode constants, as on maze3 (highway-styles has none). " + _GATE_WHY),
     TaskEntry(name="gym", module="gym", match="prefix",
               summary="any Gymnasium environment with a Box action, demonstrations from --demos (gym alone: the "
                       "environment the dataset records)",
-              defaults=(("corrective_coef", 0.0), ("eval_every", 0), ("encoder_constants", "hide")),
+              defaults=(("corrective_coef", 0.0), ("eval_every", 0), ("encoder_constants", "hide"),
+                        ("actor_gate", True)),
               why="The corrective term moves position histories; a Gymnasium observation is not one. A quick "
                   "evaluation steps the simulator: off by default, as on maze3. The encoder hides episode "
-                  "constants (a goal drawn at each reset, say), as on maze3."),
+                  "constants (a goal drawn at each reset, say), as on maze3. " + _GATE_WHY),
     TaskEntry(name="npz", module="npz", match="suffix",
               summary="a user's demonstration file: point trajectories in a box derived from the data"),
 )}

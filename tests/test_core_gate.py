@@ -60,3 +60,12 @@ def test_never_more_holders_at_once_than_locks(tmp_path):
 def test_a_gate_needs_a_lock_file():
     with pytest.raises(ValueError, match="at least one"):
         CoreGate([], 0)
+
+
+def test_the_gate_is_a_default_of_the_simulator_tasks_only():
+    from common.config import TrainConfig
+    on = {env: TrainConfig.load(None, [], env=env).actor_gate
+          for env in ("circle", "traffic", "motion", "maze3", "highway-styles", "gym:Pendulum-v1")}
+    assert on == {"circle": False, "traffic": False, "motion": False, "maze3": True, "highway-styles": True,
+                  "gym:Pendulum-v1": True}
+    assert TrainConfig.load(None, ["actor_gate=false"], env="maze3").actor_gate is False
