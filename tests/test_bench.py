@@ -62,3 +62,13 @@ def test_the_driver_is_the_learner_and_ray_workers_are_actors():
     assert cpu_role(7, 7, "python -m learner.tools.cli bench") == "learner"
     assert cpu_role(8, 7, "ray::RolloutActor.rollout") == "actors"
     assert cpu_role(9, 7, "/x/ray/raylet --raylet_socket_name=...") == "ray_runtime"
+
+
+def test_rounds_on_a_task_without_a_simulator_is_a_one_line_error(tmp_path):
+    import pytest
+
+    from common.config import ConfigError, TrainConfig
+    from learner.tools.bench import run_bench
+    cfg = TrainConfig.load(None, ["demos_per_mode=16"], env="circle")
+    with pytest.raises(ConfigError, match="--rounds 2: .*circle is not one"):
+        run_bench(["e2e"], cfg, seconds=0.1, actor_counts=[1], iterations=3, run_root=tmp_path, rounds=2)

@@ -460,6 +460,10 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
         from learner.data.task import load_task, task_module
         spec = load_task(cfg, log=lambda m: None).spec
         if getattr(spec, "kind", "") != "gymnasium":
+            if rounds > 1:
+                from common.config import ConfigError
+                raise ConfigError(f"--rounds {rounds}: repeats the runs beside the environment alone, which only a "
+                                  f"simulator task (a Gymnasium environment) has; {cfg.env} is not one")
             result["e2e"] = bench_e2e(cfg, actor_counts, iterations, run_root, modes=modes, envs=envs)
             return result
         # a simulator: beside the environment alone on the same cores, in turns
