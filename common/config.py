@@ -318,18 +318,20 @@ class TrainConfig:
                            "tensorboard package is installed; `tensorboard --logdir runs/` shows them).",
                            area="runtime")
     # --- evaluation ---------------------------------------------------------------------
-    eval_every: int = _f(250, "Quick evaluation (precision, mode shares, S-MSE, R-MSE on eval_quick held-out "
-                         "trajectories x eval_quick samples) every this many iterations during training: "
-                         "metrics.jsonl, TensorBoard, Prometheus, and eval's fig_quality_curve.png; 0 = off. "
-                         "On circle one took ~1 s beside two trainings, where an iteration takes 0.2-0.4 s: about 1 % "
-                         "of a run at 250 (not yet timed inside one run); each run's last line says what they cost.",
+    eval_every: int = _f(250, "Quick evaluation every this many iterations during training (precision and mode "
+                         "shares as `mmgail eval` computes them, S-MSE and R-MSE on eval_quick held-out "
+                         "trajectories): metrics.jsonl, TensorBoard, Prometheus, and eval's fig_quality_curve.png; "
+                         "0 = off. Each run's last line says what they cost (see docs/time_to_quality_2026-12-20.md).",
                          lo=0, area="evaluation")
     until: str = _f("", "Stop early once the quick evaluation (eval_every) meets every bar twice in a row: "
                     "comma-separated METRIC=VALUE, METRIC one of precision, min_mode_share, silhouette (at least "
                     "VALUE) or s_mse, r_mse (at most VALUE, unscaled); e.g. 'precision=0.9,s_mse=1e-4'. "
                     "'' = run all iterations.", area="evaluation")
-    eval_quick: int = _f(32, "Held-out trajectories and samples of the quick evaluation during training.",
-                         lo=1, hi=10000, area="evaluation")
+    eval_quick: int = _f(16, "Held-out trajectories (a new random draw at each quick evaluation) whose S-MSE and "
+                         "R-MSE the quick evaluation scores, each against eval_samples samples as in `mmgail eval`; "
+                         "its precision and mode shares use eval_samples prior samples against eval_trajectories "
+                         "held-out trajectories, as `mmgail eval` does. On a Gymnasium task: trajectories and "
+                         "samples of the whole quick evaluation.", lo=1, hi=10000, area="evaluation")
     eval_trajectories: int = _f(256, "Held-out expert trajectories used by R-MSE/S-MSE.", lo=1, hi=100000, area="evaluation")
     eval_samples: int = _f(256, "Reconstructions (R-MSE) and prior samples (S-MSE) per trajectory.",
                            lo=1, hi=100000, area="evaluation")

@@ -139,6 +139,28 @@ def test_quick_evaluation_during_training_is_logged(tmp_path):
     assert last["iteration"] == 3 and last["eval/r_mse"] >= 0 and 0 <= last["eval/min_mode_share"] <= 1
 
 
+def test_quick_evaluation_scores_as_eval_does(tmp_path):
+    """The quick evaluation's precision and mode shares are eval's (eval_samples prior samples
+    against eval_trajectories held-out ones, the same codes for a seed); its S-MSE and R-MSE take
+    eval_quick held-out trajectories: all of them give eval's values exactly, fewer a mean over a
+    subset that changes with the seed."""
+    import dataclasses
+    from learner.eval.evaluate import evaluate_run, quick_evaluation
+    rc, out = _train(tmp_path, "--set", "eval_trajectories=12", "--set", "eval_samples=12")
+    assert rc == 0
+    run = load_run(out)
+    full = evaluate_run(run, seed=5, log=lambda m: None)
+    whole = quick_evaluation(dataclasses.replace(run, cfg=dataclasses.replace(run.cfg, eval_quick=12)), seed=5)
+    for key in ("s_mse", "r_mse", "precision", "mode_coverage", "min_mode_share"):
+        assert whole[key] == full[key], key
+    assert whole["scored_trajectories"] == 12 and "clusters" not in whole and "interpolation" not in whole
+    small = dataclasses.replace(run, cfg=dataclasses.replace(run.cfg, eval_quick=3))
+    a, b = quick_evaluation(small, seed=5), quick_evaluation(small, seed=6)
+    assert a["scored_trajectories"] == 3 and a["precision"] == full["precision"]
+    assert a["mode_coverage"] == full["mode_coverage"]
+    assert a["s_mse"] != b["s_mse"]       # another subset (and other codes) at another seed
+
+
 def test_quick_evaluations_change_no_weight_and_report_their_cost(tmp_path, capsys):
     """The in-training evaluation reads the networks and draws from its own generator: a run with
     it ends with the same weights, bit for bit, as one without; the run logs what it cost."""

@@ -281,12 +281,35 @@ def heldout_references(run: LoadedRun, trajectories: int | None = None):
     return held, [scores.normalize(p, low, high) for p in held.positions], low, high
 
 
+def quick_evaluation(run: LoadedRun, *, seed: int) -> dict:
+    """The in-training evaluation (``eval_every``). On a point task: precision and mode shares as
+    ``mmgail eval`` computes them (``eval_samples`` prior samples against ``eval_trajectories``
+    held-out trajectories: one rollout per sample), and S-MSE / R-MSE on the first ``eval_quick``
+    held-out trajectories (round robin over the modes) against ``eval_samples`` samples each, so
+    that the nearest of as many samples counts as in ``mmgail eval``; no figures, clusters or
+    interpolation. On a Gymnasium task: ``mmgail eval`` with ``eval_quick`` trajectories and samples."""
+    cfg = run.cfg
+    if run.task.gym is not None:
+        from learner.eval.gym_eval import evaluate_gym
+        return evaluate_gym(run, trajectories=cfg.eval_quick, samples=cfg.eval_quick, seed=seed, figures_dir=None,
+                            log=lambda m: None)
+    return _evaluate_points(run, trajectories=None, samples=None, seed=seed, figures_dir=None, log=lambda m: None,
+                            scored=cfg.eval_quick)
+
+
 def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int | None, seed: int,
-                     figures_dir: Path | None, log) -> dict:
+                     figures_dir: Path | None, log, scored: int | None = None) -> dict:
+    """``scored``: the quick evaluation's number of held-out trajectories for S-MSE and R-MSE
+    (None: all of them, with clusters and interpolation too, as ``mmgail eval``)."""
     cfg, task, nets, spec = run.cfg, run.task, run.nets, run.task.spec
     K = samples or cfg.eval_samples
     held, gts, low, high = heldout_references(run, trajectories)
     n_gt = len(gts)
+    # quick: S-MSE and R-MSE on a random subset of the held-out trajectories (a new one at each
+    # evaluation, so that a hard trajectory left out once is in the next time)
+    ids_scored = (np.arange(n_gt) if scored is None else
+                  np.sort(part_rng(seed, "scored").choice(n_gt, min(scored, n_gt), replace=False)))
+    n_scored = len(ids_scored)
     starts = np.stack([p[0] for p in held.positions])
     arrays = build_expert_arrays(held, window=cfg.window, history=spec.history)
     latent = cfg.latent_dim
@@ -300,25 +323,25 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
     r_mse = None
     if has_encoder:
         rng = part_rng(seed, "reconstructions")
-        acc_r = scores.MinMseAccumulator(gts)
-        for c0 in range(0, n_gt, per_chunk):
-            ids = np.arange(c0, min(n_gt, c0 + per_chunk))
+        acc_r = scores.MinMseAccumulator([gts[i] for i in ids_scored])
+        for c0 in range(0, n_scored, per_chunk):
+            ids = ids_scored[c0:c0 + per_chunk]
             traj = np.repeat(ids, K)
             mu, logvar = posterior_codes(nets, arrays, traj, rng)
             z = reparameterize(mu, logvar, rng.standard_normal(mu.shape))
             steps = max(len(gts[i]) for i in ids) - 1
             pos = rollout_positions(nets, spec, z, starts[traj], steps, deterministic=det, rng=rng)
             pos = scores.normalize(pos, low, high)
-            for j, i in enumerate(ids):
-                acc_r.update(np.full(K, i), pos[j * K:(j + 1) * K])
+            for j in range(len(ids)):
+                acc_r.update(np.full(K, c0 + j), pos[j * K:(j + 1) * K])
         r_mse = acc_r.mean()
     # S-MSE and mode coverage -------------------------------------------------------------------
     rng = part_rng(seed, "prior")
     z_prior = rng.standard_normal((K, latent))
-    acc_s = scores.MinMseAccumulator(gts)
+    acc_s = scores.MinMseAccumulator([gts[i] for i in ids_scored])
     cover_samples = []
-    for c0 in range(0, n_gt, per_chunk):
-        ids = np.arange(c0, min(n_gt, c0 + per_chunk))
+    for c0 in range(0, n_scored, per_chunk):
+        ids = ids_scored[c0:c0 + per_chunk]
         traj = np.repeat(ids, K)
         z = np.tile(z_prior, (len(ids), 1))
         steps = max(len(gts[i]) for i in ids) - 1
@@ -326,12 +349,18 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
                                 low, high)
         for j, i in enumerate(ids):
             block = pos[j * K:(j + 1) * K]
-            acc_s.update(np.full(K, i), block)
-            if i < K and not cfg.start_from_code:
+            acc_s.update(np.full(K, c0 + j), block)
+            if scored is None and i < K and not cfg.start_from_code:
                 cover_samples.append(scores.align(block[i], len(gts[i])))
     s_mse = acc_s.mean()
+    n_cover = min(K, n_gt)
+    if scored is not None and not cfg.start_from_code:      # quick: the precision samples on their own
+        rest = np.arange(n_cover)
+        steps = max(len(gts[i]) for i in rest) - 1
+        pos = scores.normalize(rollout_positions(nets, spec, z_prior[rest], starts[rest], steps, deterministic=det,
+                                                 rng=rng), low, high)
+        cover_samples = [scores.align(pos[i], len(gts[i])) for i in rest]
     if cfg.start_from_code:      # precision samples start where their code's demonstration starts
-        n_cover = min(K, n_gt)
         steps = max(len(g) for g in gts) - 1
         pos = rollout_positions(nets, spec, z_prior[:n_cover], code_starts(run, z_prior[:n_cover]), steps,
                                 deterministic=det, rng=part_rng(seed, "precision"))
@@ -340,12 +369,15 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
         "checkpoint": _rel(run.checkpoint, run.run_dir) if run.checkpoint is not None else None,
         "iteration": run.iteration, "weights": run.weights, "env": cfg.env,
         "heldout_trajectories": n_gt, "samples": K, "deterministic_policy": det,
+        "scored_trajectories": n_scored,
         "model": cfg.model,
         "r_mse": r_mse, "s_mse": s_mse, "r_mse_x1e3": None if r_mse is None else r_mse * 1e3,
         "s_mse_x1e3": s_mse * 1e3, "model_size_mb": model_size_mb(nets),
     }
     # latent codes of held-out windows (trajectories for cvae-bc) ------------------------------------
     per_traj = CODE_SOURCES[nets.spec.codes].per_trajectory if nets.spec.has_encoder else 8
+    if scored is not None:      # quick: one window each (MMD and silhouette cost the square of the codes)
+        per_traj = 1
     wtraj = np.repeat(np.arange(n_gt), per_traj)
     codes = posterior_codes(nets, arrays, wtraj, part_rng(seed, "codes"))
     means = None if codes is None else codes[0]
@@ -353,9 +385,10 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
     nearest, nearest_mse = scores.nearest_reference(cover_samples, gts)
     result["precision"] = float(np.mean(nearest_mse < cfg.eval_precision_mse))
     result["precision_mse"] = cfg.eval_precision_mse
-    result["heldout_self_precision"] = heldout_self_precision(gts, cfg.eval_precision_mse)
-    result["runaway"] = scores.runaway_report(cover_samples, gts, nearest, nearest_mse, cfg.eval_precision_mse,
-                                              z_prior[:len(cover_samples)])
+    if scored is None:
+        result["heldout_self_precision"] = heldout_self_precision(gts, cfg.eval_precision_mse)
+        result["runaway"] = scores.runaway_report(cover_samples, gts, nearest, nearest_mse, cfg.eval_precision_mse,
+                                                  z_prior[:len(cover_samples)])
     result["aggregate_posterior"] = (None if codes is None else
                                      aggregate_posterior(codes[0], codes[1], np.random.default_rng([seed, 2025])))
     if held.modes is not None:
@@ -372,7 +405,10 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
         names = None
         result["mode_coverage"] = None
         result["silhouette"] = None
-        result["clusters"] = unlabeled_clusters(gts, nearest, nearest_mse, cfg.eval_precision_mse, seed)
+        if scored is None:
+            result["clusters"] = unlabeled_clusters(gts, nearest, nearest_mse, cfg.eval_precision_mse, seed)
+    if scored is not None:
+        return result
 
     if task.motion is not None and means is not None and held.modes is not None and len(np.unique(held.modes)) == 2:
         result["interpolation"] = motion_interpolation(run, means, wmodes, starts, held.modes, part_rng(seed, "gaits"),

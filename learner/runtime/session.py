@@ -23,7 +23,7 @@ from learner.algo.trainers import make_trainer
 from learner.data.checkpoint import (checkpoint_name, list_checkpoints, load_latest, remove_stray_temp_files,
                                      save_checkpoint)
 from learner.data.task import Task, load_task
-from learner.eval.evaluate import LoadedRun, evaluate_run
+from learner.eval.evaluate import LoadedRun, quick_evaluation
 from learner.runtime.events import EventLog
 
 
@@ -214,8 +214,7 @@ class TrainingSession:
             nets.load_state_dict(averaged_state(nets.state_dict(), self.state.average.state_dict()))
         nets.eval()
         try:
-            res = evaluate_run(LoadedRun(self.run_dir, cfg, self.task, nets, None, it, weights),
-                               trajectories=cfg.eval_quick, samples=cfg.eval_quick, seed=it, log=lambda m: None)
+            res = quick_evaluation(LoadedRun(self.run_dir, cfg, self.task, nets, None, it, weights), seed=it)
         finally:
             self.state.nets.train()
         if res["r_mse"] is not None:
