@@ -42,27 +42,23 @@ class FastKinematics(KinematicObservation):
         if self.order != "sorted" or any(f not in self._FAST_FEATURES for f in self.features):
             return super().observe()
         ego = self.observer_vehicle
-        rows = [self._row(ego, None)]
         close = self.env.road.close_objects_to(ego, self.env.PERCEPTION_DISTANCE, count=self.vehicles_count - 1,
                                                see_behind=self.see_behind, sort=True,
                                                vehicles_only=not self.include_obstacles)
-        if close:
-            origin = ego if not self.absolute else None
-            rows += [self._row(v, origin) for v in close[-self.vehicles_count + 1:]]
-        obs = np.array(rows, dtype=np.float64)
+        vehicles = [ego] + (list(close[-self.vehicles_count + 1:]) if close else [])
+        # columns presence, x, y, vx, vy; the others relative to the ego (float64, as the stock code)
+        table = np.ones((len(vehicles), 5), dtype=np.float64)
+        for i, v in enumerate(vehicles):
+            table[i, 1:3] = v.position
+            table[i, 3:5] = v.velocity
+        if not self.absolute:
+            table[1:, 1:] -= table[0, 1:]
+        obs = table[:, [self._FAST_FEATURES.index(f) for f in self.features]]
         if self.normalize:
             self._normalize(obs)
         if len(obs) < self.vehicles_count:
             obs = np.concatenate([obs, np.zeros((self.vehicles_count - len(obs), len(self.features)))])
-        return obs.astype(self.space().dtype)
-
-    def _row(self, v, origin) -> list[float]:
-        d = {"presence": 1.0, "x": v.position[0], "y": v.position[1], "vx": v.velocity[0], "vy": v.velocity[1]}
-        if origin is not None:
-            o = {"x": origin.position[0], "y": origin.position[1], "vx": origin.velocity[0], "vy": origin.velocity[1]}
-            for key in ("x", "y", "vx", "vy"):
-                d[key] -= o[key]
-        return [d[f] for f in self.features]
+        return obs.astype(np.float32)     # the stock space's dtype
 
     def _normalize(self, obs: np.ndarray) -> None:
         if not self.features_range:        # the stock ranges: +-5 and +-2 maximum speeds, the road's width

@@ -10,12 +10,17 @@ import numpy as np
 from common.gaussian import clamp_logvar
 
 
-def _np_mlp(weights: dict[str, np.ndarray], prefix: str, x: np.ndarray) -> np.ndarray:
+def _layers(weights: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The (transposed weight, bias) of each linear layer under ``prefix``, in order."""
     idx = sorted({int(k[len(prefix):].split(".")[0]) for k in weights
                   if k.startswith(prefix) and k.endswith(".weight")})
-    for j, i in enumerate(idx):
-        x = x @ weights[f"{prefix}{i}.weight"].T + weights[f"{prefix}{i}.bias"]
-        if j < len(idx) - 1:
+    return [(weights[f"{prefix}{i}.weight"].T, weights[f"{prefix}{i}.bias"]) for i in idx]
+
+
+def _np_mlp(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+    for j, (wt, b) in enumerate(layers):
+        x = x @ wt + b
+        if j < len(layers) - 1:
             np.maximum(x, 0.0, out=x)
     return x
 
@@ -31,6 +36,8 @@ class NumpyActorModel:
         self.act_mean, self.act_std = weights["policy.act_norm.mean"], weights["policy.act_norm.std"]
         self.log_std = weights["policy.log_std"]
         self.std = np.exp(self.log_std)
+        self._policy = _layers(weights, "policy.net.")     # looked up once, not at every step
+        self._encoder = _layers(weights, "encoder.net.")
         mask = weights.get("encoder.obs_mask")      # columns the encoder does not see (0); absent: none
         self.enc_mask = None if mask is None or np.all(mask == 1.0) else np.asarray(mask, dtype=np.float32)
 
@@ -44,7 +51,7 @@ class NumpyActorModel:
         if self.enc_mask is not None:
             obs = obs * self.enc_mask
         act = (w[..., self.obs_dim:] - self.act_mean) / self.act_std
-        h = _np_mlp(self.w, "encoder.net.", np.concatenate([obs, act], -1).reshape(n, -1).astype(np.float32))
+        h = _np_mlp(self._encoder, np.concatenate([obs, act], -1).reshape(n, -1).astype(np.float32))
         mu, logvar = h[:, : self.latent_dim], clamp_logvar(h[:, self.latent_dim:])
         return mu, logvar
 
@@ -52,7 +59,7 @@ class NumpyActorModel:
             deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Returns (raw actions, log-probs in the standardized space)."""
         x = np.concatenate([(obs - self.obs_mean) / self.obs_std, z], -1).astype(np.float32)
-        mean = _np_mlp(self.w, "policy.net.", x)
+        mean = _np_mlp(self._policy, x)
         if deterministic or rng is None:
             u = mean
         else:
