@@ -24,13 +24,14 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from common.gym_env import GymEnvError
     from common.motion_data import MotionDataError
     from learner.data.checkpoint import CheckpointError
+    from learner.eval.compare import CompareError
     from learner.data.manifold import ManifoldError
     from learner.eval.reference import ReferenceError
     from learner.runtime.ray_service import RayRuntimeError
     from learner.runtime.session import RunDirError
     from learner.runtime.stream import StreamError
     return (UserError, ConfigError, DemoFileError, CheckpointError, RunDirError, RayRuntimeError, StreamError,
-            MotionDataError, ManifoldError, GymEnvError, ReferenceError, FileNotFoundError)
+            MotionDataError, ManifoldError, GymEnvError, ReferenceError, CompareError, FileNotFoundError)
 
 
 MAX_CODE = 1e6
@@ -128,6 +129,18 @@ def cmd_eval(args) -> int:
     if writable:
         atomic_write_text(run_dir / "eval.json", text + "\n")
     return 0
+
+
+def cmd_compare(args) -> int:
+    from learner.eval.compare import compare, load_evaluations, summary_lines
+    defaults = [e for path in args.defaults for e in load_evaluations(path)]
+    change = [e for path in args.change for e in load_evaluations(path)]
+    metrics = [m.strip() for m in args.metrics.split(",") if m.strip()] if args.metrics else None
+    result = compare(defaults, change, metrics)
+    for line in summary_lines(result):
+        print(line, file=sys.stderr)
+    print(json.dumps(result, indent=2))
+    return 0 if result["passes"] else 1
 
 
 def cmd_generate(args) -> int:
@@ -337,6 +350,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--force", action="store_true", help="overwrite existing output files")
     g.set_defaults(func=cmd_generate)
+
+    c = sub.add_parser("compare", help="judge a change against the defaults' spread over seeds (the rule for "
+                       "changes that round differently); prints JSON, exit 1 when it fails")
+    c.add_argument("--defaults", nargs="+", required=True, metavar="EVAL",
+                   help="the defaults' evaluations: eval.json files, run directories, or a set kept in docs/")
+    c.add_argument("--change", nargs="+", required=True, metavar="EVAL", help="the change's evaluations (3 seeds)")
+    c.add_argument("--metrics", help="comma-separated metrics to judge (default: every one all evaluations give "
+                   "of precision, min_mode_share, silhouette, s_mse, r_mse)")
+    c.set_defaults(func=cmd_compare)
 
     b = sub.add_parser("bench", help="measure throughput and memory; prints JSON")
     b.add_argument("what", nargs="?", default="all", choices=("all", "wire", "rollout", "learner", "ppo", "e2e"))
