@@ -89,7 +89,7 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "(precision 0.67 against 1.00 from the code's own reset, seed 2), so the encoder hides such "
                   "episode constants. "
                   "100 episodes a route record in ~10 s; 60 held-out episodes and 120 prior samples evaluate "
-                  "in under a minute. A quick evaluation rolls out ~190 episodes in the simulator (19-23 s "
+                  "in under a minute. A quick evaluation of 32 x 32 rolled out ~190 episodes in the simulator (19-23 s "
                   "beside another run, against 0.22 s an iteration): off by default. " + _GATE_WHY),
     TaskEntry(name="highway-styles", module="highway_styles",
               summary="three driving styles (aggressive, polite, cautious) in highway-env traffic; IDM + MOBIL "
