@@ -284,10 +284,10 @@ def heldout_references(run: LoadedRun, trajectories: int | None = None):
 def quick_evaluation(run: LoadedRun, *, seed: int) -> dict:
     """The in-training evaluation (``eval_every``). On a point task: precision and mode shares as
     ``mmgail eval`` computes them (``eval_samples`` prior samples against ``eval_trajectories``
-    held-out trajectories: one rollout per sample), and S-MSE / R-MSE on the first ``eval_quick``
-    held-out trajectories (round robin over the modes) against ``eval_samples`` samples each, so
-    that the nearest of as many samples counts as in ``mmgail eval``; no figures, clusters or
-    interpolation. On a Gymnasium task: ``mmgail eval`` with ``eval_quick`` trajectories and samples."""
+    held-out trajectories: one rollout per sample), and S-MSE / R-MSE on ``eval_quick`` held-out
+    trajectories drawn at random for each ``seed`` (a few hard trajectories carry the mean, so a
+    fixed first few would not do), each against ``eval_samples`` samples, so that the nearest of as
+    many samples counts as in ``mmgail eval``; no figures, clusters or interpolation. On a Gymnasium task: ``mmgail eval`` with ``eval_quick`` trajectories and samples."""
     cfg = run.cfg
     if run.task.gym is not None:
         from learner.eval.gym_eval import evaluate_gym
