@@ -43,24 +43,20 @@ def test_lower_is_better_for_the_errors_and_better_by_any_margin_passes():
     assert j["passes"] and not j["better"]                        # 1.0 lies inside 0.95 + 2 sd
 
 
-def test_needs_a_spread_and_one_task():
+def test_needs_a_spread_and_one_task(tmp_path):
     with pytest.raises(CompareError, match="at least 2 seeds"):
         judge_metric("precision", [0.9], [0.9])
     with pytest.raises(CompareError, match="unknown metric"):
         judge_metric("accuracy", [0.9, 0.8], [0.9])
-    a = load_evaluations_from([{"env": "circle", "precision": 0.9}, {"env": "circle", "precision": 0.8}])
-    b = load_evaluations_from([{"env": "traffic", "precision": 0.9}])
+    a = _set(tmp_path / "a.json", [{"env": "circle", "precision": 0.9}, {"env": "circle", "precision": 0.8}])
+    b = _set(tmp_path / "b.json", [{"env": "traffic", "precision": 0.9}])
     with pytest.raises(CompareError, match="different tasks"):
         compare(a, b)
 
 
-def load_evaluations_from(items, tmp=None):
-    import tempfile
-    from pathlib import Path
-    d = Path(tempfile.mkdtemp())
-    p = d / "set.json"
-    p.write_text(json.dumps({"evaluations": items}))
-    return load_evaluations(p)
+def _set(path, items):
+    path.write_text(json.dumps({"evaluations": items}))
+    return load_evaluations(path)
 
 
 def _eval(path, env="circle", **metrics):
