@@ -36,12 +36,69 @@ def test_env_alone_steps_random_actions_in_the_bounds_or_zeros_as_the_task_asks(
         spec, q = _Spec(), queue.Queue()
         _env_alone_worker(spec, 3, 0.05, 0, q, mode)
         acts = np.concatenate(spec.env.actions)
-        assert q.get() > 0 and acts.shape[1] == 2 and len(acts) >= 3
+        rate, steps, episodes = q.get()
+        assert rate > 0 and steps == len(acts) and episodes == 0
+        assert acts.shape[1] == 2 and len(acts) >= 3
         if mode == "zeros":
             assert np.all(acts == 0)
         else:
             assert np.all(np.abs(acts[:, 0]) <= 1) and np.all(np.abs(acts[:, 1]) <= 2)
             assert acts[:, 1].std() > 0.5          # spread over the wider axis's bounds
+
+
+class _Episodes(_Recorder):
+    """Observations of ``obs_dim`` columns that move with the step count; every env's episode ends
+    at every third step."""
+    def __init__(self, obs_dim):
+        super().__init__()
+        self.obs_dim, self.t, self.resets = obs_dim, 0, 0
+
+    def _obs(self, n):
+        return np.full((n, self.obs_dim), 0.1 * (self.t % 3), dtype=np.float32)
+
+    def step(self, a):
+        self.actions.append(np.array(a))
+        self.t += 1
+        return self._obs(len(a)), np.full(len(a), self.t % 3 == 0)
+
+    def reset(self, mask=None):
+        self.resets += 1
+        return self._obs(2)
+
+
+def test_env_alone_policy_mode_drives_with_the_untrained_policy_one_z_per_episode():
+    import pytest
+
+    from common.config import TrainConfig
+    from common.numpy_policy import NumpyActorModel
+    from learner.data.task import load_task
+    from learner.tools.bench import untrained_policy
+    cfg = TrainConfig.load(None, ["demos_per_mode=4"], env="circle")
+    policy = untrained_policy(cfg, load_task(cfg, log=lambda m: None))
+    spec, q = _Spec(), queue.Queue()
+    spec.env = _Episodes(policy["obs_dim"])
+    _env_alone_worker(spec, 2, 0.05, 3, q, "policy", policy=policy)
+    rate, steps, episodes = q.get()
+    got = np.concatenate(spec.env.actions)
+    n_steps = len(spec.env.actions)
+    assert n_steps >= 3
+    assert steps == 2 * n_steps and episodes == 2 * (n_steps // 3) and spec.env.resets == 1 + n_steps // 3
+    # by hand: the same model and draws, a new z for each env whose episode ended
+    model, rng, env = NumpyActorModel(**policy), np.random.default_rng(3), _Episodes(policy["obs_dim"])
+    obs = env.reset()
+    z = rng.standard_normal((2, model.latent_dim)).astype(np.float32)
+    want = []
+    for _ in range(n_steps):
+        a = model.act(obs, z, rng)[0]
+        want.append(a)
+        obs, done = env.step(a)
+        if done.any():
+            obs = env.reset(mask=done)
+            z[done] = rng.standard_normal((int(done.sum()), model.latent_dim))
+    np.testing.assert_array_equal(got, np.concatenate(want))
+    assert np.abs(got[0] - got[1]).max() > 0          # two envs, two codes: two actions
+    with pytest.raises(ValueError, match="needs the policy"):
+        _env_alone_worker(_Spec(), 1, 0.01, 0, queue.Queue(), "policy")
 
 
 def test_shares_of_the_environment_alone_on_all_cores_and_on_the_actors_cores():

@@ -28,6 +28,9 @@ import os
 import threading
 import time
 from pathlib import Path
+from typing import Callable
+
+import numpy as np
 
 
 from common.config import TrainConfig
@@ -288,45 +291,88 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
             "note": "single process, policy+value PPO only (no discriminator/encoder), reward 0"}
 
 
+def _env_alone_actions(actions: str, low: np.ndarray, high: np.ndarray) -> Callable:
+    """A function ``(rng, num_envs) -> actions`` for the environment alone: "random" (uniform in
+    the bounds) or "zeros"."""
+    if actions == "random":
+        return lambda rng, n: rng.uniform(low, high, size=(n, len(low)))
+    if actions == "zeros":
+        return lambda rng, n: np.clip(np.zeros((n, len(low))), low, high)
+    raise ValueError(f"unknown environment-alone actions {actions!r} (random, zeros or policy)")
+
+
 def _env_alone_worker(spec, num_envs: int, seconds: float, seed: int, out, actions: str = "random",
-                      start=None) -> None:
-    """Step ``spec``'s environment for ``seconds`` and put the rate on ``out``. With ``start`` (a
-    barrier), the clock starts only when every process has built its environment, so that no
-    process's window overlaps another's start-up."""
-    import numpy as np
+                      start=None, policy=None) -> None:
+    """Step ``spec``'s environment for ``seconds`` and put (steps/s, steps, episodes ended) on
+    ``out``. ``actions``: "random" (uniform in the bounds), "zeros", or "policy": the untrained
+    policy drives, as an actor's first rollout does (``policy``: :class:`NumpyActorModel`'s
+    keyword arguments; one z from N(0, I) per episode; its forward pass is in the time, as in an
+    actor's). With ``start`` (a barrier), the clock starts only when every process has built its
+    environment, so that no process's window overlaps another's start-up."""
     rng = np.random.default_rng(seed)
     env = spec.make_vec_env(num_envs, rng)
-    low, high = np.asarray(spec.act_low), np.asarray(spec.act_high)
+    if actions == "policy":
+        if policy is None:
+            raise ValueError('actions="policy" needs the policy (NumpyActorModel keyword arguments)')
+        from common.numpy_policy import NumpyActorModel
+        model = NumpyActorModel(**policy)
+        obs = env.reset()
+        z = rng.standard_normal((num_envs, model.latent_dim)).astype(np.float32)
+    else:
+        draw = _env_alone_actions(actions, np.asarray(spec.act_low), np.asarray(spec.act_high))
     if start is not None:
         start.wait()
-    steps, t0 = 0, time.perf_counter()
+    steps, episodes, t0 = 0, 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        a = rng.uniform(low, high, size=(num_envs, len(low))) if actions == "random" else \
-            np.clip(np.zeros((num_envs, len(low))), low, high)
-        _, done = env.step(a)
+        a = model.act(obs, z, rng)[0] if actions == "policy" else draw(rng, num_envs)
+        obs, done = env.step(a)
         if done.any():
-            env.reset(mask=done)
+            episodes += int(done.sum())
+            obs = env.reset(mask=done)
+            if actions == "policy":
+                z[done] = rng.standard_normal((int(done.sum()), model.latent_dim))
         steps += num_envs
-    out.put(steps / (time.perf_counter() - t0))
+    out.put((steps / (time.perf_counter() - t0), steps, episodes))
 
 
-def bench_env_alone(cfg: TrainConfig, spec, seconds: float, processes: int, actions: str = "random") -> dict:
+def bench_env_alone(cfg: TrainConfig, spec, seconds: float, processes: int, actions: str = "random",
+                    policy=None) -> dict:
     """Steps/s of ``spec``'s environment alone (``envs_per_actor`` envs a process) in ``processes``
-    processes at once: what the cores can step with no policy and no learner. ``actions``:
-    "random" (uniform in the bounds) or "zeros" (for a task whose random actions end episodes at
-    once, so that resets would dominate: the task module's ``ENV_ALONE_ACTIONS`` says which)."""
+    processes at once: what the cores can step with no learner, no Ray and no wire. ``actions``: see
+    :func:`_env_alone_worker` (the task module's ``ENV_ALONE_ACTIONS`` says which; "policy" needs
+    ``policy``). Also the mean episode length, to compare with the actors'."""
     import multiprocessing as mp
     ctx = mp.get_context("spawn")
     q, start = ctx.Queue(), ctx.Barrier(processes)
-    procs = [ctx.Process(target=_env_alone_worker, args=(spec, cfg.envs_per_actor, seconds, i, q, actions, start))
+    procs = [ctx.Process(target=_env_alone_worker,
+                         args=(spec, cfg.envs_per_actor, seconds, i, q, actions, start, policy))
              for i in range(processes)]
     for p in procs:
         p.start()
-    rates = [q.get(timeout=seconds + 120) for _ in procs]
+    got = [q.get(timeout=seconds + 120) for _ in procs]
     for p in procs:
         p.join()
-    return {"processes": processes, "envs_per_process": cfg.envs_per_actor, "steps_per_s": sum(rates),
-            "per_process": rates, "actions": actions}
+    rates = [g[0] for g in got]
+    steps, episodes = sum(g[1] for g in got), sum(g[2] for g in got)
+    out = {"processes": processes, "envs_per_process": cfg.envs_per_actor, "steps_per_s": sum(rates),
+           "per_process": rates, "actions": actions}
+    if episodes:
+        out["episode_length"] = steps / episodes
+    return out
+
+
+def untrained_policy(cfg: TrainConfig, task) -> dict:
+    """:class:`NumpyActorModel`'s keyword arguments for the policy a run of ``cfg`` starts with
+    (its networks built from the run seed, as the learner builds them)."""
+    import torch
+
+    from common.expert_arrays import build_expert_arrays
+    from learner.algo.state import build_nets
+    spec = task.spec
+    torch.manual_seed(cfg.seed)
+    nets = build_nets(cfg, spec, build_expert_arrays(task.train, window=cfg.window, history=spec.history))
+    return {"weights": nets.actor_weights(), "obs_dim": spec.obs_dim, "act_dim": spec.act_dim,
+            "latent_dim": cfg.latent_dim, "window": cfg.window}
 
 
 def bench_e2e(cfg: TrainConfig, actor_counts: list[int], iterations: int, run_root: Path, *,
@@ -428,14 +474,14 @@ def _median(xs: list[float]) -> float:
 
 
 def _gym_round(cfg: TrainConfig, spec, actions: str, seconds: float, actor_counts, iterations, run_root: Path,
-               modes, envs) -> dict:
+               modes, envs, policy=None) -> dict:
     """One round on a simulator task: the environment alone on all cores before the first
     end-to-end run and after each, then alone in 1 process and on all cores once more."""
     def bracket() -> float:
-        return bench_env_alone(cfg, spec, seconds, cfg.ray_num_cpus, actions)["steps_per_s"]
+        return bench_env_alone(cfg, spec, seconds, cfg.ray_num_cpus, actions, policy)["steps_per_s"]
 
     e2e = bench_e2e(cfg, actor_counts, iterations, run_root, modes=modes, envs=envs, alone=bracket)
-    alone = {n: bench_env_alone(cfg, spec, seconds, n, actions) for n in sorted({1, cfg.ray_num_cpus})}
+    alone = {n: bench_env_alone(cfg, spec, seconds, n, actions, policy) for n in sorted({1, cfg.ray_num_cpus})}
     whole, on_actor = env_alone_shares(e2e["runs"], alone[cfg.ray_num_cpus]["steps_per_s"], cfg.ray_num_cpus)
     e2e["share_of_env_alone"] = whole
     e2e["share_on_actor_cores"] = on_actor
@@ -458,7 +504,8 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
         result["ppo"] = bench_ppo(cfg, seconds)
     if "e2e" in what:
         from learner.data.task import load_task, task_module
-        spec = load_task(cfg, log=lambda m: None).spec
+        task = load_task(cfg, log=lambda m: None)
+        spec = task.spec
         if getattr(spec, "kind", "") != "gymnasium":
             if rounds > 1:
                 from common.config import ConfigError
@@ -468,8 +515,9 @@ def run_bench(what: list[str], cfg: TrainConfig, *, seconds: float, actor_counts
             return result
         # a simulator: beside the environment alone on the same cores, in turns
         actions = getattr(task_module(cfg.env), "ENV_ALONE_ACTIONS", "random")
+        policy = untrained_policy(cfg, task) if actions == "policy" else None
         done = [_gym_round(cfg, spec, actions, seconds, actor_counts, iterations, run_root / f"round{r}", modes,
-                           envs) for r in range(rounds)]
+                           envs, policy) for r in range(rounds)]
         result.update(done[0])
         if rounds > 1:
             result["rounds"] = done

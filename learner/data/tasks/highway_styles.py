@@ -36,10 +36,10 @@ MODE_NAMES = highway.STYLE_NAMES
 EXPERTS = ("idm-mobil",)
 PERCENTILES = (5.0, 95.0)
 """A precise rollout's statistics lie within these percentiles of its style's held-out demonstrations."""
-ENV_ALONE_ACTIONS = "zeros"
-"""``mmgail bench e2e``'s environment-alone rate drives with zero actions (straight on at the start
-speed, so episodes run their 40 steps as a trained policy's do); random steering leaves the road
-within a few steps, and the resets would dominate."""
+ENV_ALONE_ACTIONS = "policy"
+"""``mmgail bench e2e``'s environment-alone rate drives with the untrained policy (as an actor's
+first rollouts do), so that its episodes end as the actors' do: random steering leaves the road
+within a few steps (resets would dominate), and zero actions never crash or leave the road."""
 SD_FLOOR = 0.1
 """Per-style standard deviations are floored at this share of the statistic's sd over all styles
 (the cautious style never changes lane: its sd of lane changes is 0) ..."""
