@@ -129,3 +129,15 @@ def test_rounds_on_a_task_without_a_simulator_is_a_one_line_error(tmp_path):
     cfg = TrainConfig.load(None, ["demos_per_mode=16"], env="circle")
     with pytest.raises(ConfigError, match="--rounds 2: .*circle is not one"):
         run_bench(["e2e"], cfg, seconds=0.1, actor_counts=[1], iterations=3, run_root=tmp_path, rounds=2)
+
+
+def test_machine_cores_split_busy_idle_and_steal_from_proc_stat():
+    from learner.tools.bench import machine_cores, machine_ticks
+    a = machine_ticks("cpu  100 10 20 500 5 1 2 7 0 0\n")
+    b = machine_ticks("cpu  250 90 40 540 15 2 3 27 0 0\n")
+    assert a == {"user": 100, "nice": 10, "system": 20, "idle": 500, "iowait": 5, "irq": 1, "softirq": 2, "steal": 7}
+    got = machine_cores(a, b, 2.0, tick=100)
+    # over 2 s at 100 ticks/s: busy (150 + 80 + 20 + 1 + 1) / 200, idle (40 + 10) / 200, steal 20 / 200
+    import pytest
+    assert got == pytest.approx({"busy": 252 / 200, "nice": 80 / 200, "idle": 50 / 200, "steal": 20 / 200}, rel=1e-12)
+    assert machine_ticks("intr 1 2 3\n") is None and machine_cores(None, b, 2.0) is None

@@ -112,6 +112,39 @@ def cores_by_role(before: dict[int, tuple[float, str]], after: dict[int, tuple[f
     return {k: v / wall_s for k, v in used.items()}
 
 
+MACHINE_FIELDS = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+"""The first fields of /proc/stat's ``cpu`` line, in clock ticks summed over the cores."""
+
+
+def machine_ticks(stat_text: str | None = None) -> dict[str, int] | None:
+    """The whole machine's CPU time by kind (``MACHINE_FIELDS``, clock ticks) from /proc/stat's
+    first line; None where there is no /proc/stat."""
+    if stat_text is None:
+        try:
+            with open("/proc/stat") as fh:
+                stat_text = fh.readline()
+        except OSError:
+            return None
+    parts = stat_text.split()
+    if not parts or parts[0] != "cpu":
+        return None
+    return {k: int(v) for k, v in zip(MACHINE_FIELDS, parts[1:])}
+
+
+def machine_cores(before: dict[str, int] | None, after: dict[str, int] | None, wall_s: float,
+                  tick: float | None = None) -> dict[str, float] | None:
+    """Cores of the whole machine by kind between two ``machine_ticks``: ``busy`` (user, nice,
+    system, irq, softirq; nice is where the actors' time goes under ``actor_nice``), ``idle``
+    (idle and iowait: no process wanted the core) and ``steal`` (the hypervisor ran something
+    else), so that a run's idle cores show whether its processes waited or the machine did."""
+    if before is None or after is None or wall_s <= 0:
+        return None
+    tick = tick or os.sysconf("SC_CLK_TCK")
+    d = {k: (after[k] - before[k]) / tick / wall_s for k in MACHINE_FIELDS}
+    return {"busy": d["user"] + d["nice"] + d["system"] + d["irq"] + d["softirq"], "nice": d["nice"],
+            "idle": d["idle"] + d["iowait"], "steal": d["steal"]}
+
+
 class PeakRss:
     def __init__(self, interval: float = 0.2) -> None:
         self.peak = 0
@@ -430,12 +463,13 @@ def _e2e_run(c: TrainConfig, run_dir: Path, train_ray) -> dict:
     def on_it(it, m):
         if it == 2:
             t["t0"], t["s0"], t["cpu0"] = time.perf_counter(), m["env_steps"], tree_cpu_seconds(me)
+            t["m0"] = machine_ticks()
         elif it > 2:
             t["upd"].append(m["time/update_s"])
             t["wait"].append(m["time/rollout_s"])
             if "rollout/episode_length" in m:
                 t["ep_len"].append(m["rollout/episode_length"])
-            t["cpu1"] = tree_cpu_seconds(me)
+            t["cpu1"], t["m1"] = tree_cpu_seconds(me), machine_ticks()
         t["t1"], t["s1"] = time.perf_counter(), m["env_steps"]
 
     train_ray(c, run_dir, log=lambda m: None, on_iteration=on_it)
@@ -446,6 +480,9 @@ def _e2e_run(c: TrainConfig, run_dir: Path, train_ray) -> dict:
            "steps_per_update": c.batch_size, "horizon": c.horizon}
     if "cpu1" in t:
         out["cores"] = cores_by_role(t["cpu0"], t["cpu1"], dt)
+        machine = machine_cores(t["m0"], t["m1"], dt)
+        if machine is not None:
+            out["machine_cores"] = machine
     if t["ep_len"]:
         out["episode_length"] = sum(t["ep_len"]) / len(t["ep_len"])
     return out
