@@ -287,7 +287,8 @@ def quick_evaluation(run: LoadedRun, *, seed: int) -> dict:
     held-out trajectories: one rollout per sample), and S-MSE / R-MSE on ``eval_quick`` held-out
     trajectories drawn at random for each ``seed`` (a few hard trajectories carry the mean, so a
     fixed first few would not do), each against ``eval_samples`` samples, so that the nearest of as
-    many samples counts as in ``mmgail eval``; no figures, clusters or interpolation. On a Gymnasium task: ``mmgail eval`` with ``eval_quick`` trajectories and samples."""
+    many samples counts as in ``mmgail eval``; no figures, clusters or interpolation. On a
+    Gymnasium task: ``mmgail eval`` with ``eval_quick`` trajectories and samples."""
     cfg = run.cfg
     if run.task.gym is not None:
         from learner.eval.gym_eval import evaluate_gym

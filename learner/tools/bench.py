@@ -344,7 +344,8 @@ def _env_alone_worker(spec, num_envs: int, seconds: float, seed: int, out, actio
     environment, so that no process's window overlaps another's start-up."""
     rng = np.random.default_rng(seed)
     env = spec.make_vec_env(num_envs, rng)
-    if actions == "policy":
+    driven = actions == "policy"
+    if driven:
         if policy is None:
             raise ValueError('actions="policy" needs the policy (NumpyActorModel keyword arguments)')
         from common.numpy_policy import NumpyActorModel
@@ -357,12 +358,12 @@ def _env_alone_worker(spec, num_envs: int, seconds: float, seed: int, out, actio
         start.wait()
     steps, episodes, t0 = 0, 0, time.perf_counter()
     while time.perf_counter() - t0 < seconds:
-        a = model.act(obs, z, rng)[0] if actions == "policy" else draw(rng, num_envs)
+        a = model.act(obs, z, rng)[0] if driven else draw(rng, num_envs)
         obs, done = env.step(a)
         if done.any():
             episodes += int(done.sum())
             obs = env.reset(mask=done)
-            if actions == "policy":
+            if driven:
                 z[done] = rng.standard_normal((int(done.sum()), model.latent_dim))
         steps += num_envs
     out.put((steps / (time.perf_counter() - t0), steps, episodes))
