@@ -320,6 +320,58 @@ def test_motion_task_on_manifold_and_without(tmp_path):
         load_task(cfg, tmp_path / "other", log=lambda m: None, must_have_manifold=True)
 
 
+def _gait_clip(freq, hip_amp, knee, elbow, frames=120, fps=30.0):
+    """A clip whose left hip swings as hip_amp * sin(2 pi freq t), knees held at ``knee`` and
+    elbows at +-``elbow`` (the rest of the pose zero)."""
+    t = np.arange(frames) / fps
+    p = np.zeros((frames, P.POSE_DIM))
+    j = P.JOINT_NAMES.index
+    p[:, 3 * j("L_Hip")] = hip_amp * np.sin(2 * np.pi * freq * t)
+    p[:, 3 * j("L_Knee")] = p[:, 3 * j("R_Knee")] = knee
+    p[:, 3 * j("L_Elbow") + 1], p[:, 3 * j("R_Elbow") + 1] = -elbow, elbow
+    return p
+
+
+def test_gait_stats_and_stride_speed_by_hand():
+    from learner.eval.motion_out import LEG_LENGTH, gait_stats, stride_speed
+    s = gait_stats(_gait_clip(1.0, 0.4, 0.7, 0.3, frames=300), 30.0)
+    assert s[0] == pytest.approx(1.0, abs=0.01)
+    # 5th to 95th percentile of 0.4 sin over whole cycles: 2 * 0.4 * sin(0.45 pi)
+    assert s[1] == pytest.approx(0.8 * math.sin(0.45 * math.pi), abs=0.01)
+    assert s[2] == pytest.approx(0.7) and s[3] == pytest.approx(0.3)
+    assert np.isnan(gait_stats(np.zeros((5, P.POSE_DIM)), 30.0)).all()
+    j = P.JOINT_NAMES.index
+    leg = np.linalg.norm(P.OFFSETS[j("L_Knee")]) + np.linalg.norm(P.OFFSETS[j("L_Ankle")])
+    assert LEG_LENGTH == pytest.approx(leg)
+    assert stride_speed(1.5, 1.0) == pytest.approx(4 * leg * math.sin(0.5) * 1.5)
+
+
+def test_gait_judge_ranges_labels_and_rules():
+    from learner.eval.motion_out import GAIT_WIDEN, gait_reference, gait_stats, judge_gaits
+    rng = np.random.default_rng(0)
+    walk = [_gait_clip(rng.uniform(0.8, 1.0), rng.uniform(0.35, 0.45), rng.uniform(0.9, 1.1), rng.uniform(0.25, 0.35))
+            for _ in range(40)]
+    run = [_gait_clip(rng.uniform(1.3, 1.6), rng.uniform(0.6, 0.7), rng.uniform(1.7, 1.9), rng.uniform(1.25, 1.35))
+           for _ in range(40)]
+    modes = np.array([0] * 40 + [1] * 40)
+    ref = gait_reference(walk + run, modes, 30.0)
+    stats = np.array([gait_stats(c, 30.0) for c in walk])
+    lo, hi = np.percentile(stats, 1, axis=0), np.percentile(stats, 99, axis=0)
+    np.testing.assert_allclose(ref[0]["low"], lo - GAIT_WIDEN * (hi - lo))
+    np.testing.assert_allclose(ref[0]["high"], hi + GAIT_WIDEN * (hi - lo))
+    probe = np.array([gait_stats(c, 30.0) for c in (
+        _gait_clip(0.9, 0.4, 1.0, 0.3),       # a walk
+        _gait_clip(1.45, 0.65, 1.8, 1.3),     # a run
+        _gait_clip(1.45, 0.65, 1.8, 1.1),     # a run with its elbows too straight: nearest run, out of range
+        _gait_clip(0.9, 0.4, 1.0, 0.3),       # a walk that ended early
+        np.zeros((120, P.POSE_DIM)),          # frozen
+    )])
+    j = judge_gaits(probe, np.array([False, False, False, True, False]), ref)
+    assert j["labels"][:4].tolist() == [0, 1, 1, 0]
+    assert j["precise"].tolist() == [True, True, False, False, False]
+    assert j["distance"][0] < j["distance"][2]
+
+
 def test_motion_train_generate_interpolate_eval(tmp_path, capsys):
     from learner.tools.cli import main
     run = tmp_path / "run"
@@ -342,6 +394,14 @@ def test_motion_train_generate_interpolate_eval(tmp_path, capsys):
     res = json.loads(capsys.readouterr().out)
     assert res["env"] == "motion" and res["r_mse"] >= 0 and set(res["mode_coverage"]) == {"walk", "run"}
     assert len(res["interpolation"]["cadence_hz"]) == 7 and isinstance(res["interpolation"]["monotonic"], bool)
+    # precision by the gait judge; the pose-MSE numbers kept beside it
+    assert "nearest gait" in res["precision_rule"] and set(res["gait_share"]) == {"walk", "run"}
+    assert 0.0 <= res["precision"] <= 1.0 and 0.0 <= res["precision_pose_mse"] <= 1.0
+    assert sum(res["gait_share"].values()) == pytest.approx(1.0)
+    assert res["heldout_self_precision"] == 1.0 and 0.0 <= res["demonstration_precision"] <= 1.0
+    pair = res["interpolation_pairs"][0]
+    assert set(pair["features"]) == {"stride_speed", "cadence_hz", "hip_swing_rad"}
+    assert res["interpolation_summary"]["measured_on"] in (["stride_speed"], ["progress"])
 
 
 def test_no_manifold_flag_needs_motion(capsys):

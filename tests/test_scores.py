@@ -39,6 +39,16 @@ def test_normalize_known_bounds_and_zero_range():
     np.testing.assert_allclose(normalize(x, low, high), [[0.5, 0.0], [1.0, 2.0], [0.0, -1.0]])
 
 
+def test_denormalize_hand_values_and_round_trip():
+    from learner.eval.scores import denormalize
+    low, high = np.array([0.0, 10.0]), np.array([2.0, 10.0])
+    np.testing.assert_allclose(denormalize(np.array([[0.5, 0.0], [1.0, 2.0]]), low, high), [[1.0, 10.0], [2.0, 12.0]])
+    x = np.random.default_rng(3).normal(size=(2, 5, 2))
+    np.testing.assert_allclose(denormalize(normalize(x, low, high), low, high), x)
+    with pytest.raises(ValueError, match=r"\(3, 3\)"):
+        denormalize(np.zeros((3, 3)), low, high)
+
+
 def test_normalize_maps_expert_set_to_unit_box_and_batches():
     rng = np.random.default_rng(0)
     trajs = [rng.normal(size=(int(t), 3)) * [1, 10, 100] for t in (4, 7, 5)]

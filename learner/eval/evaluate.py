@@ -408,6 +408,11 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
         result["silhouette"] = None
         if scored is None:
             result["clusters"] = unlabeled_clusters(gts, nearest, nearest_mse, cfg.eval_precision_mse, seed)
+    if task.motion is not None and held.modes is not None:
+        result["precision_pose_mse"] = result["precision"]
+        if "heldout_self_precision" in result:
+            result["heldout_self_precision_pose_mse"] = result["heldout_self_precision"]
+        result.update(motion_precision(run, held, cover_samples, low, high))
     if scored is not None:
         return result
 
@@ -434,6 +439,51 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
     return result
 
 
+def motion_precision(run: LoadedRun, held, samples: list[np.ndarray], low, high) -> dict:
+    """Motion's precision, by the gait judge (:func:`learner.eval.motion_out.judge_gaits`): each
+    prior sample is decoded and judged against the held-out clips of its nearest gait; a pose MSE
+    threshold does not fit 63-D poses (held-out clips are 20-26x circle's threshold from each
+    other). ``demonstration_precision``, the training demonstrations judged the same way, is what
+    a model that reproduced its data exactly would score. The MSE-based numbers stay under
+    ``precision_pose_mse`` and ``heldout_self_precision_pose_mse``."""
+    from learner.eval import motion_out as mo
+    motion, names = run.task.motion, list(held.mode_names or ("walk", "run"))
+    ref_clips = [motion.to_poses(p) for p in held.positions]
+    ref = mo.gait_reference(ref_clips, held.modes, motion.fps)
+    raw = [scores.denormalize(s, low, high) for s in samples]
+    lengths = [mo.episode_length(r) for r in raw]
+    stats = np.array([mo.gait_stats(motion.to_poses(r[:n]), motion.fps) for r, n in zip(raw, lengths)])
+    ended = np.array([n < len(r) for r, n in zip(raw, lengths)], dtype=bool)
+    j = mo.judge_gaits(stats.reshape(-1, len(mo.GAIT_STATS)), ended, ref)
+    ref_stats = np.array([mo.gait_stats(c, motion.fps) for c in ref_clips])
+    self_j = mo.judge_gaits(ref_stats, np.zeros(len(ref_clips), dtype=bool), ref)
+    demo_stats = np.array([mo.gait_stats(motion.to_poses(p), motion.fps) for p in run.task.train.positions])
+    demo_j = mo.judge_gaits(demo_stats, np.zeros(len(demo_stats), dtype=bool), ref)
+    out = {"precision": float(j["precise"].mean()) if len(raw) else None}
+    share = scores.mode_coverage(j["labels"], len(names)) if len(raw) else [0.0] * len(names)
+    per_gait = {}
+    for k, name in enumerate(names):
+        mine = stats[j["labels"] == k]
+        per_gait[name] = {"demonstrations": dict(zip(mo.GAIT_STATS, _rounded(ref[k]["mean"]))) if k in ref else None,
+                          "range": [_rounded(ref[k]["low"]), _rounded(ref[k]["high"])] if k in ref else None,
+                          "samples": dict(zip(mo.GAIT_STATS, _rounded(np.nanmean(mine, axis=0)))) if len(mine) else None,
+                          "precision": float(j["precise"][j["labels"] == k].mean()) if len(mine) else None}
+    out.update({
+        "precision_rule": (f"decoded, ran its full length, and cadence, hip swing, knee peak and elbow flexion each "
+                           f"within the {mo.GAIT_PERCENTILES[0]:g}th-{mo.GAIT_PERCENTILES[1]:g}th percentiles of the "
+                           f"nearest gait's held-out clips"),
+        "gait_share": dict(zip(names, share)), "min_gait_share": min(share), "gait_statistics": per_gait,
+        "ended_early": float(ended.mean()) if len(raw) else None,
+        "heldout_self_precision": float(self_j["precise"].mean()),
+        "demonstration_precision": float(demo_j["precise"].mean()),
+    })
+    return out
+
+
+def _rounded(v) -> list:
+    return [None if not np.isfinite(x) else round(float(x), 4) for x in np.asarray(v, dtype=np.float64)]
+
+
 def unlabeled_clusters(gts, nearest: np.ndarray, nearest_mse: np.ndarray, threshold: float, seed: int) -> dict:
     """For data without mode labels: group the held-out trajectories (:func:`scores.cluster_trajectories`:
     k-means on their normalized positions at 32 evenly spaced times, k = 2..8 by silhouette), give
@@ -457,7 +507,8 @@ def interpolation_report(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, 
     features, their smoothness) and ``interpolation_summary`` (the worst pair), see
     :mod:`learner.eval.interpolation`; one figure per pair. Rollouts start where mode a's first
     held-out trajectory starts; on motion they run twice the training horizon, which the cadence
-    needs, and are decoded."""
+    needs, and are decoded, and the feature that sums them up is the stride speed (an estimate from
+    the cadence and the hip's swing: the root's translation is not modelled)."""
     from learner.data.task import task_module
     cfg, task, spec = run.cfg, run.task, run.task.spec
     mod = task_module(cfg.env)
@@ -465,14 +516,14 @@ def interpolation_report(run: LoadedRun, means: np.ndarray, wmodes: np.ndarray, 
     primary = getattr(mod, "interpolation_primary", getattr(mod, "INTERPOLATION_PRIMARY", None))
     steps, rspec = spec.max_steps, spec
     if task.motion is not None:
-        from learner.eval.motion_out import cadence_hz, episode_length
+        from learner.eval.motion_out import episode_length, gait_stats, stride_speed
         steps = 2 * spec.max_steps
         rspec = dataclasses.replace(spec, max_steps=steps)
 
-        def cadence(points):
-            c = cadence_hz(task.motion.to_poses(points[:episode_length(points)]), task.motion.fps)
-            return {"cadence_hz": float("nan") if c is None else float(c)}
-        features, primary = cadence, "cadence_hz"
+        def gait(points):
+            cad, swing, _, _ = gait_stats(task.motion.to_poses(points[:episode_length(points)]), task.motion.fps)
+            return {"stride_speed": stride_speed(cad, swing), "cadence_hz": float(cad), "hip_swing_rad": float(swing)}
+        features, primary = gait, "stride_speed"
     pairs_out, k = [], cfg.eval_interpolation_codes
 
     def make_rollout(start):

@@ -8,7 +8,8 @@ is rolled out, and two things are measured along the segment:
   ``d(x_k, x_0) / (d(x_k, x_0) + d(x_k, x_K))`` with ``d`` the time-aligned MSE of normalized
   positions: 0 at mode a's end, 1 at mode b's. Every task has it.
 - **features** the task defines (``interpolation_features`` in its module): circle the fitted
-  radius and centre, traffic the exit heading, motion the cadence.
+  radius and centre, traffic the exit heading, motion the stride speed (from the
+  cadence and the hip's swing), the cadence and the swing.
 
 From each sequence come ``monotone`` (no step against the direction of the whole change beyond
 2 % of it) and ``largest_step_share``: the largest change between neighbouring codes as a share of

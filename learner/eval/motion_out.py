@@ -1,6 +1,8 @@
 """Decoded motion out: generated manifold trajectories -> poses -> BVH files, a stick-figure strip
 (like the paper's Fig. 8) and the trajectories on the manifold in 2-D (PCA, like Fig. 4c).
-Also the cadence (dominant frequency of the decoded hip angle) used to check interpolation."""
+Also the cadence (dominant frequency of the decoded hip angle) used to check interpolation, and
+the gait judge behind motion's precision: a decoded clip is precise when its cadence, hip swing,
+knee and elbow flexion lie within the range of its nearest gait's held-out clips."""
 
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from common.motion_data import write_bvh  # noqa: E402
-from common.pose import BONES, dominant_frequency, forward_kinematics, hip_flexion  # noqa: E402
+from common.pose import BONES, JOINT_NAMES, OFFSETS, dominant_frequency, forward_kinematics, hip_flexion  # noqa: E402
 from learner.eval import figures  # noqa: E402
 
 
@@ -34,6 +36,81 @@ def cadence_hz(poses: np.ndarray, fps: float) -> float | None:
     if len(poses) < 8:
         return None
     return dominant_frequency(hip_flexion(poses), fps)
+
+
+GAIT_STATS: tuple[str, ...] = ("cadence_hz", "hip_swing_rad", "knee_peak_rad", "elbow_flexion_rad")
+"""What the gait judge measures on a decoded clip (:func:`gait_stats`)."""
+GAIT_PERCENTILES = (1.0, 99.0)
+GAIT_WIDEN = 0.2
+"""A clip is precise when every statistic lies within these percentiles of its nearest gait's
+held-out clips, the range widened on each side by ``GAIT_WIDEN`` of its span (see
+:func:`judge_gaits`). Measured on the procedural clips (256 held out): unwidened, fresh clips of
+the same generator passed 0.78 of the time (the tails of 128 clips a gait are noisy), widened by
+0.1 0.92, by 0.2 0.96; the gaits' ranges stay far apart (walking cadence 0.75-1.10 Hz, running
+1.24-1.66) and a frozen pose never passes."""
+GAIT_SD_MIN = 1e-3
+_J = {name: i for i, name in enumerate(JOINT_NAMES)}
+LEG_LENGTH = float(np.linalg.norm(OFFSETS[_J["L_Knee"]]) + np.linalg.norm(OFFSETS[_J["L_Ankle"]]))
+"""Hip to ankle in the rest pose (m), for :func:`stride_speed`."""
+
+
+def gait_stats(poses: np.ndarray, fps: float) -> np.ndarray:
+    """(4,) statistics of one decoded clip, in the order of :data:`GAIT_STATS`: the cadence (gait
+    cycles/s, :func:`cadence_hz`), the left hip's swing (5th to 95th percentile of its flexion,
+    rad), the knees' peak flexion (95th percentile of both knees' x rotation, rad) and the elbows'
+    mean flexion (mean magnitude of both elbows' y rotation, rad). NaN for a clip shorter than
+    8 frames."""
+    p = np.asarray(poses, dtype=np.float64)
+    if len(p) < 8:
+        return np.full(len(GAIT_STATS), np.nan)
+    hip = hip_flexion(p)
+    knees = p[:, [3 * _J["L_Knee"], 3 * _J["R_Knee"]]]
+    elbows = p[:, [3 * _J["L_Elbow"] + 1, 3 * _J["R_Elbow"] + 1]]
+    return np.array([dominant_frequency(hip, fps), np.percentile(hip, 95) - np.percentile(hip, 5),
+                     np.percentile(knees, 95), np.abs(elbows).mean()])
+
+
+def stride_speed(cadence: float, hip_swing: float) -> float:
+    """An estimate of walking speed (m/s) from the gait alone, since the root's translation is not
+    modelled: a foot on the ground moves 2 L sin(swing / 2) against the hip while the body passes
+    over it (one step, L = :data:`LEG_LENGTH`), two steps a gait cycle. No flight phase, so a run
+    is underestimated; it serves to compare clips of one model, not as a measured speed."""
+    return float(4.0 * LEG_LENGTH * np.sin(hip_swing / 2.0) * cadence)
+
+
+def gait_reference(clips: Sequence[np.ndarray], modes: np.ndarray, fps: float) -> dict[int, dict]:
+    """Per gait (mode index): mean, sd (floored at :data:`GAIT_SD_MIN`) and the range
+    (:data:`GAIT_PERCENTILES`, widened by :data:`GAIT_WIDEN`) of the statistics of its held-out clips."""
+    stats = np.array([gait_stats(c, fps) for c in clips])
+    modes = np.asarray(modes)
+    out = {}
+    for k in np.unique(modes):
+        s = stats[modes == k]
+        s = s[np.all(np.isfinite(s), axis=1)]
+        if len(s) == 0:
+            raise ValueError(f"gait {int(k)}: no held-out clip of 8 frames or more to judge against")
+        lo, hi = np.percentile(s, GAIT_PERCENTILES[0], axis=0), np.percentile(s, GAIT_PERCENTILES[1], axis=0)
+        out[int(k)] = {"mean": s.mean(0), "sd": np.maximum(s.std(0), GAIT_SD_MIN),
+                       "low": lo - GAIT_WIDEN * (hi - lo), "high": hi + GAIT_WIDEN * (hi - lo), "n": int(len(s))}
+    return out
+
+
+def judge_gaits(stats: np.ndarray, ended: np.ndarray, reference: dict[int, dict]) -> dict:
+    """Judge K clips by their statistics (K, 4): each gets the gait whose held-out clips it is
+    nearest to (distance standardized by that gait's sd) and is precise when it ran its full
+    length (``ended`` False: it did not leave the valid region) and every statistic lies within
+    that gait's range (:func:`gait_reference`). Returns ``labels`` (K,), ``precise`` (K,), ``distance`` (K,)."""
+    S = np.asarray(stats, dtype=np.float64).reshape(-1, len(GAIT_STATS))
+    gaits = sorted(reference)
+    d2 = np.stack([(((S - reference[k]["mean"]) / reference[k]["sd"]) ** 2).sum(1) for k in gaits], axis=1)
+    d2 = np.where(np.isfinite(d2), d2, np.inf)
+    near = np.argmin(d2, axis=1)
+    labels = np.array([gaits[c] for c in near], dtype=np.int64)
+    lo = np.stack([reference[k]["low"] for k in labels]) if len(S) else np.zeros((0, S.shape[1]))
+    hi = np.stack([reference[k]["high"] for k in labels]) if len(S) else np.zeros((0, S.shape[1]))
+    inside = np.all((S >= lo) & (S <= hi), axis=1)
+    return {"labels": labels, "precise": inside & ~np.asarray(ended, dtype=bool),
+            "distance": np.sqrt(d2[np.arange(len(S)), near])}
 
 
 def plot_stick_strip(path, clips: Sequence[np.ndarray], labels: Sequence[str], *, frames: int = 3,

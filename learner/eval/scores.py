@@ -34,6 +34,7 @@ import numpy as np
 __all__ = [
     "position_bounds",
     "normalize",
+    "denormalize",
     "align",
     "trajectory_mse",
     "min_mse_to_candidates",
@@ -186,6 +187,17 @@ def normalize(traj, low, high) -> np.ndarray:
     span = hi - lo
     span = np.where(span == 0, 1.0, span)
     return (arr - lo) / span
+
+
+def denormalize(traj, low, high) -> np.ndarray:
+    """The inverse of :func:`normalize`: ``x * (high - low) + low`` per dimension (a dimension
+    with zero range is multiplied by 1)."""
+    lo, hi = _bounds(low, high)
+    arr = np.asarray(traj, dtype=np.float64)
+    if arr.ndim < 1 or arr.shape[-1] != lo.shape[0]:
+        raise ValueError(f"traj must end with a dimension of size {lo.shape[0]} to match low/high, got shape {arr.shape}")
+    span = hi - lo
+    return arr * np.where(span == 0, 1.0, span) + lo
 
 
 def align(gen: np.ndarray, length: int) -> np.ndarray:
