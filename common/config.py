@@ -247,6 +247,14 @@ class TrainConfig:
                                  lo=1, hi=100000, area="algorithm")
     corrective_steps: int = _f(8, "Translated (s, a) steps drawn from each corrective window's trajectory.",
                                lo=1, hi=10000, area="algorithm")
+    blend_coef: float = _f(0.0, "Weight of the blend term: on the segment between two modes' centres in the latent "
+                           "space (k-means of the encoder means of expert windows, k by silhouette, found again "
+                           "at each update), the policy's action at an expert state is asked to be the same blend "
+                           "of its actions at the two centres, so that a slider between modes passes through "
+                           "in-between behaviour (an idea for the behaviour between modes; 0 = off).",
+                           lo=0, area="algorithm")
+    blend_pairs: int = _f(64, "Codes on centre segments per joint step for the blend term (4 expert states each).",
+                          lo=1, hi=100000, area="algorithm")
     # --- discriminator ------------------------------------------------------------------
     discriminator: str = _f("vail", "Discriminator: 'vail' (information bottleneck) or 'gail' (plain).",
                             choices=("vail", "gail"), area="algorithm")

@@ -109,7 +109,7 @@ REGISTRY: dict[str, ModelSpec] = {spec.name: spec for spec in (
               paper_s_mse=(("circle", 66.970), ("traffic", 2.679), ("motion", 8.915)), paper_size_mb=0.282),
     ModelSpec(name="ours", label="Ours", trainer="adversarial",
               summary="GAIL+VAIL+cVAE+contrastive",
-              latent="encoder", joint_terms=("cvae", "contrastive", "mmd", "corrective"), codes="encoder",
+              latent="encoder", joint_terms=("cvae", "contrastive", "mmd", "corrective", "blend"), codes="encoder",
               trained=_ADVERSARIAL + ("encoder",),
               paper_r_mse=(("circle", 0.156), ("traffic", 0.040), ("motion", 5.481)),
               paper_s_mse=(("circle", 0.076), ("traffic", 0.046), ("motion", 7.354)), paper_size_mb=0.282),

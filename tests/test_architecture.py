@@ -151,7 +151,7 @@ def test_every_registry_entry_builds_trains_one_step_and_checkpoints(model, tmp_
     from learner.runtime.trainer import train
     spec = model_spec(model)
     cfg = TrainConfig(**{**SMALL, "model": model, "runtime": "inline", "iterations": 1, "bc_iterations": 1,
-                         "cvae_bc_iterations": 1, "checkpoint_every": 1})
+                         "cvae_bc_iterations": 1, "checkpoint_every": 1, "blend_coef": 0.5})   # blend: off by default
     assert cfg.total_iterations == 1
     metrics = train(cfg, tmp_path / model, log=lambda m: None)
     assert metrics["iteration"] == 1 and np.isfinite(metrics["loss/total"])
@@ -161,7 +161,7 @@ def test_every_registry_entry_builds_trains_one_step_and_checkpoints(model, tmp_
         assert any(k.startswith(f"{name}.") for k in run.nets.state_dict())
     assert set(run.nets.used_modules()) == set(spec.trained)
     term_keys = {"cvae": "loss/cvae_nll", "contrastive": "loss/contrastive", "posterior": "loss/posterior_nll",
-                 "mmd": "loss/mmd", "corrective": "loss/corrective_nll"}
+                 "mmd": "loss/mmd", "corrective": "loss/corrective_nll", "blend": "loss/blend"}
     for term in spec.joint_terms:       # every joint term of the model ran and reported its loss
         assert np.isfinite(metrics[term_keys[term]]), term
     for term in set(term_keys) - set(spec.joint_terms):

@@ -50,6 +50,9 @@ class JointStep:
     def draw(self, steps: int, *, rollout_terms: bool = True) -> list[dict[str, dict]]:
         """Every term's expert draws for ``steps`` joint steps, one vectorized draw per term."""
         terms = [t for t in self.terms if rollout_terms or not t.needs_rollout]
+        for t in terms:
+            if hasattr(t, "refresh"):     # state found from the current networks (the blend term's centres)
+                t.refresh(self.state.nets, self.state.sampler)
         per_term = {t.name: t.draw(self.state.sampler, self.state.gen, steps) for t in terms}
         return [{name: d[i] for name, d in per_term.items()} for i in range(steps)]
 

@@ -242,6 +242,80 @@ class CorrectiveTerm:
         return self.weight * nll, {"loss/corrective_nll": nll.detach()}
 
 
+class BlendTerm:
+    """blend_coef * squared distance of the policy's standardized mean at (s, z_a) from the same
+    blend of its means at the two ends, (1 - a) mu(s, c_i) + a mu(s, c_j), where
+    z_a = (1 - a) c_i + a c_j lies on the segment between two of the modes' centres c in the latent
+    space, a ~ U(0, 1), and s are expert states of any mode.
+
+    Nothing in the demonstrations or the discriminator asks for behaviour between modes, so the
+    policy switches from one mode to the next wherever it likes, usually at once. This term asks for
+    a blend only on the segments between centres, which is where a slider between two modes runs,
+    and leaves the rest of the latent space to the other terms. The centres are the k-means
+    centres (k = 2 .. :attr:`MAX_MODES` by silhouette, 2 restarts) of the encoder means of
+    :attr:`CENTRE_WINDOWS` expert windows, found again by :meth:`refresh` every
+    :attr:`REFRESH_EVERY` updates (~0.3 s each on the 2-core machine beside other runs); with fewer
+    than two groups the term asks nothing (its rows are the centre's own).
+
+    Gradients flow through all three means: with the ends' blend held fixed as a target the
+    policy chased it (moving the middle moved the ends more; the loss grew 10^4-fold in 50 Adam
+    steps on circle's networks), as a bootstrapped target can."""
+
+    name = "blend"
+    needs_rollout = False
+    CENTRE_WINDOWS = 256
+    MAX_MODES = 6
+    STATES = 4
+    REFRESH_EVERY = 10
+
+    def __init__(self, cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> None:
+        self.weight, self.pairs, self.latent = cfg.blend_coef, cfg.blend_pairs, cfg.latent_dim
+        self.centres = np.zeros((1, self.latent), dtype=np.float32)
+        self.k, self.calls = 1, 0
+
+    def refresh(self, nets: Nets, sampler: ExpertSampler) -> None:
+        """The modes' centres from the current encoder (no gradients), at the first call and every
+        :attr:`REFRESH_EVERY` calls after it."""
+        from common.clusters import best_kmeans
+        self.calls += 1
+        if (self.calls - 1) % self.REFRESH_EVERY:
+            return
+        feats = torch.from_numpy(sampler.window_features(sampler.windows(self.CENTRE_WINDOWS)))
+        with torch.no_grad():
+            mu = nets.encoder(feats)[0].double().numpy()
+        best = best_kmeans(mu, self.MAX_MODES, sampler.rng, restarts=2)
+        if best is None:
+            self.centres, self.k = mu.mean(0, keepdims=True).astype(np.float32), 1
+            return
+        labels, k, _ = best
+        self.centres = np.stack([mu[labels == j].mean(0) for j in range(k)]).astype(np.float32)
+        self.k = k
+
+    def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
+        n, k = steps * self.pairs, self.k
+        a = sampler.rng.integers(0, k, size=n)
+        b = (a + sampler.rng.integers(1, k, size=n)) % k if k > 1 else a
+        rows = sampler.rng.integers(0, len(sampler.x.states), size=(n, self.STATES))
+        alpha = torch.rand((steps, self.pairs, 1), generator=gen)
+        ca = torch.from_numpy(self.centres[a]).view(steps, self.pairs, -1)
+        cb = torch.from_numpy(self.centres[b]).view(steps, self.pairs, -1)
+        rows = torch.from_numpy(rows).view(steps, self.pairs, self.STATES)
+        return [{"ends": torch.stack([ca[i], cb[i]]), "alpha": alpha[i], "rows": rows[i]} for i in range(steps)]
+
+    def policy_rows(self, draw, enc, ctx):
+        ca, cb = draw["ends"]
+        za = (1.0 - draw["alpha"]) * ca + draw["alpha"] * cb
+        codes = torch.cat([ca, cb, za]).repeat_interleave(self.STATES, dim=0)
+        states = ctx.expert_states[draw["rows"].reshape(-1)].repeat(3, 1)
+        return states, codes
+
+    def loss(self, draw, enc, means, ctx):
+        at_a, at_b, between = means.view(3, self.pairs, self.STATES, -1)
+        alpha = draw["alpha"][:, :, None]
+        err = (between - (1.0 - alpha) * at_a - alpha * at_b).pow(2).sum(-1).mean()
+        return self.weight * err, {"loss/blend": err.detach()}
+
+
 def corrective_actions(moves: torch.Tensor, rule: str, max_action: float) -> torch.Tensor:
     """The action that makes each move (n, dim) under an action rule: its unit vector for
     ``direction`` (e_1 for a null move), the move clipped to +-max_action for ``displacement``."""
@@ -268,7 +342,7 @@ def expert_moves(arrays: ExpertArrays, spec: KinematicSpec) -> np.ndarray:
 
 
 TERMS: dict[str, type] = {"cvae": CvaeTerm, "contrastive": ContrastiveTerm, "posterior": PosteriorTerm,
-                          "mmd": MmdTerm, "corrective": CorrectiveTerm}
+                          "mmd": MmdTerm, "corrective": CorrectiveTerm, "blend": BlendTerm}
 
 
 def make_terms(names: tuple[str, ...], cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays
