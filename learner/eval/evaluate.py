@@ -474,6 +474,7 @@ def motion_precision(run: LoadedRun, held, samples: list[np.ndarray], low, high)
                            f"nearest gait's held-out clips"),
         "gait_share": dict(zip(names, share)), "min_gait_share": min(share), "gait_statistics": per_gait,
         "ended_early": float(ended.mean()) if len(raw) else None,
+        "outside_range": dict(zip(mo.GAIT_STATS, (j["outside"].mean(0).tolist() if len(raw) else [None] * 4))),
         "heldout_self_precision": float(self_j["precise"].mean()),
         "demonstration_precision": float(demo_j["precise"].mean()),
     })

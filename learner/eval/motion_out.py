@@ -99,7 +99,8 @@ def judge_gaits(stats: np.ndarray, ended: np.ndarray, reference: dict[int, dict]
     """Judge K clips by their statistics (K, 4): each gets the gait whose held-out clips it is
     nearest to (distance standardized by that gait's sd) and is precise when it ran its full
     length (``ended`` False: it did not leave the valid region) and every statistic lies within
-    that gait's range (:func:`gait_reference`). Returns ``labels`` (K,), ``precise`` (K,), ``distance`` (K,)."""
+    that gait's range (:func:`gait_reference`). Returns ``labels`` (K,), ``precise`` (K,), ``distance``
+    (K,) and ``outside`` (K, 4): which statistics fell outside the range."""
     S = np.asarray(stats, dtype=np.float64).reshape(-1, len(GAIT_STATS))
     gaits = sorted(reference)
     d2 = np.stack([(((S - reference[k]["mean"]) / reference[k]["sd"]) ** 2).sum(1) for k in gaits], axis=1)
@@ -108,9 +109,9 @@ def judge_gaits(stats: np.ndarray, ended: np.ndarray, reference: dict[int, dict]
     labels = np.array([gaits[c] for c in near], dtype=np.int64)
     lo = np.stack([reference[k]["low"] for k in labels]) if len(S) else np.zeros((0, S.shape[1]))
     hi = np.stack([reference[k]["high"] for k in labels]) if len(S) else np.zeros((0, S.shape[1]))
-    inside = np.all((S >= lo) & (S <= hi), axis=1)
-    return {"labels": labels, "precise": inside & ~np.asarray(ended, dtype=bool),
-            "distance": np.sqrt(d2[np.arange(len(S)), near])}
+    outside = ~((S >= lo) & (S <= hi))
+    return {"labels": labels, "precise": ~outside.any(axis=1) & ~np.asarray(ended, dtype=bool),
+            "distance": np.sqrt(d2[np.arange(len(S)), near]), "outside": outside}
 
 
 def plot_stick_strip(path, clips: Sequence[np.ndarray], labels: Sequence[str], *, frames: int = 3,
