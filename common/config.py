@@ -253,6 +253,9 @@ class TrainConfig:
                            "of its actions at the two centres, so that a slider between modes passes through "
                            "in-between behaviour (an idea for the behaviour between modes; 0 = off).",
                            lo=0, area="algorithm")
+    blend_states: str = _f("experts", "Where the blend term asks for its blends: at 'experts' states, or at the "
+                           "states of the update's own 'rollouts' (where codes between modes take the policy).",
+                           choices=("experts", "rollouts"), area="algorithm")
     blend_pairs: int = _f(64, "Codes on centre segments per joint step for the blend term (4 expert states each).",
                           lo=1, hi=100000, area="algorithm")
     # --- discriminator ------------------------------------------------------------------

@@ -114,3 +114,20 @@ def test_blend_trains_the_policy_only_and_steps_lower_it():
         loss.backward()
         opt.step()
     assert np.mean(seen[-10:]) < 0.3 * np.mean(seen[:10])
+
+
+def test_blend_on_rollout_states_reads_the_minibatch_and_falls_back_to_experts():
+    learner, arrays = _learner(blend_coef=1.0, blend_pairs=3, blend_states="rollouts")
+    term = next(t for t in learner.terms if t.name == "blend")
+    term.centres, term.k = np.array([[-1.0, 0.0], [1.0, 0.0]], dtype=np.float32), 2
+    draw = term.draw(ExpertSampler(arrays, np.random.default_rng(0)), torch.Generator().manual_seed(3), 1)[0]
+    obs = torch.randn(10, arrays.states.shape[1])
+    ctx = StepContext(nets=learner.nets, expert_states=torch.from_numpy(arrays.states),
+                      expert_actions=torch.from_numpy(arrays.actions), ppo_obs=obs)
+    states, codes = term.policy_rows(draw, None, ctx)
+    want = obs[(draw["where"] * 10).long()]
+    torch.testing.assert_close(states, want.repeat(3, 1))
+    assert codes.shape == (3 * 3 * term.STATES, 2)
+    ctx.ppo_obs = None          # no minibatch (the representation step): expert states
+    states, _ = term.policy_rows(draw, None, ctx)
+    torch.testing.assert_close(states, torch.from_numpy(arrays.states)[draw["rows"].reshape(-1)].repeat(3, 1))

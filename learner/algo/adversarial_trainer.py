@@ -78,6 +78,7 @@ class JointStep:
         rows: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         if ppo is not None:
             ctx.ppo_z = self.latent.code(enc.get("ppo"), ppo["eps"], ppo.get("prior"))
+            ctx.ppo_obs = ppo["obs"]
             rows["ppo"] = (ppo["obs"], ctx.ppo_z)
         for t in terms:
             r = t.policy_rows(draws[t.name], enc.get(t.name), ctx)

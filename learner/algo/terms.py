@@ -46,6 +46,7 @@ class StepContext:
     expert_states: torch.Tensor                # (M, obs_dim), flat expert steps
     expert_actions: torch.Tensor               # (M, act_dim)
     ppo_z: torch.Tensor | None = None          # codes of the PPO minibatch rows (None without PPO)
+    ppo_obs: torch.Tensor | None = None        # observations of the PPO minibatch rows (None without PPO)
     policy_windows: torch.Tensor | None = None  # the policy's own windows of the minibatch rows
 
 
@@ -246,7 +247,9 @@ class BlendTerm:
     """blend_coef * squared distance of the policy's standardized mean at (s, z_a) from the same
     blend of its means at the two ends, (1 - a) mu(s, c_i) + a mu(s, c_j), where
     z_a = (1 - a) c_i + a c_j lies on the segment between two of the modes' centres c in the latent
-    space, a ~ U(0, 1), and s are expert states of any mode.
+    space, a ~ U(0, 1), and s are expert states of any mode (``blend_states = experts``) or states
+    of the update's own rollouts, the PPO minibatch's (``rollouts``; expert states where a step has
+    no minibatch).
 
     Nothing in the demonstrations or the discriminator asks for behaviour between modes, so the
     policy switches from one mode to the next wherever it likes, usually at once. This term asks for
@@ -256,6 +259,12 @@ class BlendTerm:
     :attr:`CENTRE_WINDOWS` expert windows, found again by :meth:`refresh` every
     :attr:`REFRESH_EVERY` updates (~0.3 s each on the 2-core machine beside other runs); with fewer
     than two groups the term asks nothing (its rows are the centre's own).
+
+    The idea behind rollout states: a policy linear in z at every state moves, at z_a, by the same blend of the
+    two modes' vector fields, whose attractor lies between theirs (two orbits' attractions blend
+    into one between them). Linear only on the demonstrations' states, it can still switch: at
+    codes between two circles' it was (loss 0.004-0.009 on circle, seed 0) and the rollouts
+    still jumped from one circle to the other (largest step 0.90-1.00 of the change).
 
     Gradients flow through all three means: with the ends' blend held fixed as a target the
     policy chased it (moving the middle moved the ends more; the loss grew 10^4-fold in 50 Adam
@@ -270,6 +279,7 @@ class BlendTerm:
 
     def __init__(self, cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> None:
         self.weight, self.pairs, self.latent = cfg.blend_coef, cfg.blend_pairs, cfg.latent_dim
+        self.on_rollouts = cfg.blend_states == "rollouts"
         self.centres = np.zeros((1, self.latent), dtype=np.float32)
         self.k, self.calls = 1, 0
 
@@ -300,14 +310,22 @@ class BlendTerm:
         ca = torch.from_numpy(self.centres[a]).view(steps, self.pairs, -1)
         cb = torch.from_numpy(self.centres[b]).view(steps, self.pairs, -1)
         rows = torch.from_numpy(rows).view(steps, self.pairs, self.STATES)
-        return [{"ends": torch.stack([ca[i], cb[i]]), "alpha": alpha[i], "rows": rows[i]} for i in range(steps)]
+        where = torch.rand((steps, self.pairs * self.STATES), generator=gen) if self.on_rollouts else None
+        return [{"ends": torch.stack([ca[i], cb[i]]), "alpha": alpha[i], "rows": rows[i],
+                 **({} if where is None else {"where": where[i]})} for i in range(steps)]
+
+    def states(self, draw, ctx) -> torch.Tensor:
+        """(pairs * STATES, obs_dim): the states the term asks its blends at."""
+        if self.on_rollouts and ctx.ppo_obs is not None:
+            n = ctx.ppo_obs.shape[0]
+            return ctx.ppo_obs[(draw["where"] * n).long().clamp_max(n - 1)]
+        return ctx.expert_states[draw["rows"].reshape(-1)]
 
     def policy_rows(self, draw, enc, ctx):
         ca, cb = draw["ends"]
         za = (1.0 - draw["alpha"]) * ca + draw["alpha"] * cb
         codes = torch.cat([ca, cb, za]).repeat_interleave(self.STATES, dim=0)
-        states = ctx.expert_states[draw["rows"].reshape(-1)].repeat(3, 1)
-        return states, codes
+        return self.states(draw, ctx).repeat(3, 1), codes
 
     def loss(self, draw, enc, means, ctx):
         at_a, at_b, between = means.view(3, self.pairs, self.STATES, -1)
