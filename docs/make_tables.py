@@ -57,9 +57,10 @@ TABLES = (
             "landed_defaults_part_streams"),
     ), ("s_mse", "r_mse", "precision", "success", "min_share")),
     Table("motion", "motion", (
-        Row("the paper's configuration, one seed (`docs/paper.toml`; today's defaults not run yet)",
-            "results_motion.json", None),
-    ), ("s_mse", "r_mse", "min_share")),
+        Row("defaults (one seed so far)", "results_motion_2026-12-20.json", "defaults (2026-12-20)"),
+        Row("the paper's configuration (`--config docs/paper.toml`)", "results_motion_2026-12-20.json",
+            "paper config (2026-12-20)"),
+    ), ("s_mse", "r_mse", "precision", "min_share")),
 )
 
 HEADERS = {"s_mse": "S-MSE ×1e-3", "r_mse": "R-MSE ×1e-3", "precision": "precision",
