@@ -257,7 +257,7 @@ class BlendTerm:
     and leaves the rest of the latent space to the other terms. The centres are the k-means
     centres (k = 2 .. :attr:`MAX_MODES` by silhouette, 2 restarts) of the encoder means of
     :attr:`CENTRE_WINDOWS` expert windows, found again by :meth:`refresh` every
-    :attr:`REFRESH_EVERY` updates (~0.3 s each on the 2-core machine beside other runs); with fewer
+    :attr:`REFRESH_EVERY` updates (~0.1 s each on the 2-core machine beside other runs); with fewer
     than two groups the term asks nothing (its rows are the centre's own).
 
     The idea behind rollout states: a policy linear in z at every state moves, at z_a, by the same blend of the
