@@ -449,13 +449,13 @@ def motion_precision(run: LoadedRun, held, samples: list[np.ndarray], low, high)
     from learner.eval import motion_out as mo
     motion, names = run.task.motion, list(held.mode_names or ("walk", "run"))
     ref_clips = [motion.to_poses(p) for p in held.positions]
-    ref = mo.gait_reference(ref_clips, held.modes, motion.fps)
+    ref_stats = np.array([mo.gait_stats(c, motion.fps) for c in ref_clips])
+    ref = mo.gait_reference_from_stats(ref_stats, held.modes)
     raw = [scores.denormalize(s, low, high) for s in samples]
     lengths = [mo.episode_length(r) for r in raw]
     stats = np.array([mo.gait_stats(motion.to_poses(r[:n]), motion.fps) for r, n in zip(raw, lengths)])
     ended = np.array([n < len(r) for r, n in zip(raw, lengths)], dtype=bool)
     j = mo.judge_gaits(stats.reshape(-1, len(mo.GAIT_STATS)), ended, ref)
-    ref_stats = np.array([mo.gait_stats(c, motion.fps) for c in ref_clips])
     self_j = mo.judge_gaits(ref_stats, np.zeros(len(ref_clips), dtype=bool), ref)
     demo_stats = np.array([mo.gait_stats(motion.to_poses(p), motion.fps) for p in run.task.train.positions])
     demo_j = mo.judge_gaits(demo_stats, np.zeros(len(demo_stats), dtype=bool), ref)

@@ -81,7 +81,12 @@ def stride_speed(cadence: float, hip_swing: float) -> float:
 def gait_reference(clips: Sequence[np.ndarray], modes: np.ndarray, fps: float) -> dict[int, dict]:
     """Per gait (mode index): mean, sd (floored at :data:`GAIT_SD_MIN`) and the range
     (:data:`GAIT_PERCENTILES`, widened by :data:`GAIT_WIDEN`) of the statistics of its held-out clips."""
-    stats = np.array([gait_stats(c, fps) for c in clips])
+    return gait_reference_from_stats(np.array([gait_stats(c, fps) for c in clips]), modes)
+
+
+def gait_reference_from_stats(stats: np.ndarray, modes: np.ndarray) -> dict[int, dict]:
+    """:func:`gait_reference` from the clips' statistics (K, 4), for a caller that has them."""
+    stats = np.asarray(stats, dtype=np.float64).reshape(-1, len(GAIT_STATS))
     modes = np.asarray(modes)
     out = {}
     for k in np.unique(modes):
