@@ -249,7 +249,7 @@ class TrainConfig:
                                lo=1, hi=10000, area="algorithm")
     blend_coef: float = _f(0.0, "Weight of the blend term: on the segment between two modes' centres in the latent "
                            "space (k-means of the encoder means of expert windows, k by silhouette, found again "
-                           "at each update), the policy's action at an expert state is asked to be the same blend "
+                           "every 10 updates), the policy's action at an expert state is asked to be the same blend "
                            "of its actions at the two centres, so that a slider between modes passes through "
                            "in-between behaviour (an idea for the behaviour between modes; 0 = off).",
                            lo=0, area="algorithm")

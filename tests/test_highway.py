@@ -86,6 +86,45 @@ def test_recorded_actions_replayed_open_loop_in_stock_highway_give_the_same_epis
         env.close()
 
 
+def test_a_jittered_expert_replays_open_loop_and_steers_back_to_its_lane():
+    """With steering jitter the executed (recorded) action still replays the episode exactly; the
+    same seed gives the same jitter; the cautious ego leaves its lane's centre and is steered
+    back without a lane change, where the clean expert never moves sideways."""
+    clean = highway.record(2, seed=5, styles=highway.STYLES[2:])
+    jit = highway.record(2, seed=5, styles=highway.STYLES[2:], steer_noise=0.1)
+    again = highway.record(2, seed=5, styles=highway.STYLES[2:], steer_noise=0.1)
+    assert all(np.array_equal(a.actions, b.actions) for a, b in zip(jit, again))
+    env = _stock_env()
+    try:
+        for ep in jit:
+            obs, _ = env.reset(seed=ep.seed)
+            got = [obs]
+            for a in ep.actions:
+                obs, *_ = env.step(a.astype(np.float32))
+                got.append(obs)
+            assert np.array_equal(np.stack(got).astype(np.float64), ep.observations)
+    finally:
+        env.close()
+    for c, j in zip(clean, jit):
+        assert c.seed == j.seed and not j.crashed and j.length == highway.MAX_STEPS
+        y_c = c.observations[:, 0, 1] * highway.Y_RANGE
+        y_j = j.observations[:, 0, 1] * highway.Y_RANGE
+        off = np.abs(y_j - highway.LANE_WIDTH * np.rint(y_j / highway.LANE_WIDTH))
+        assert np.all(y_c == y_c[0])                      # the clean cautious expert: no sideways move
+        assert 0.05 < off.mean() < 1.0 and off.max() < highway.LANE_WIDTH / 2
+        assert highway.episode_stats(j.observations.reshape(j.length + 1, -1))[1] == 0
+        # the steering differs from the clean run's by about the jitter, and the mean comes back
+        assert 0.05 < np.std(j.actions[:, 1] - c.actions[:, 1]) < 0.3
+    with pytest.raises(ValueError, match="steer_noise"):
+        highway.record(1, seed=5, steer_noise=-0.1)
+    # the task's experts: its own first (no jitter, the source as before), the jittered one by name
+    assert task.EXPERTS == ("idm-mobil", "idm-mobil-jitter")
+    assert task.STEER_NOISE[task.EXPERTS[0]] == 0.0
+    from common.config import ConfigError
+    with pytest.raises(ConfigError, match="idm-mobil, idm-mobil-jitter"):
+        task.record_episodes(1, 5, expert="idm")
+
+
 def test_the_three_experts_drive_three_separable_styles():
     eps = highway.record(6, seed=1)
     assert [e.mode for e in eps] == [0] * 6 + [1] * 6 + [2] * 6

@@ -189,12 +189,23 @@ def make_env(max_steps: int = MAX_STEPS):
     return gymnasium.make(ENV_ID, max_episode_steps=int(max_steps), **env_kwargs())
 
 
-def record(per_style: int, seed: int, max_steps: int = MAX_STEPS, styles=STYLES) -> list[Episode]:
+def record(per_style: int, seed: int, max_steps: int = MAX_STEPS, styles=STYLES,
+           steer_noise: float = 0.0) -> list[Episode]:
     """``per_style`` episodes of each style's expert, one environment, in style order. Episode k
-    is reset with the k-th seed of ``np.random.SeedSequence(seed)``."""
+    is reset with the k-th seed of ``np.random.SeedSequence(seed)``.
+
+    ``steer_noise`` > 0 jitters the steering: at every step the action the ego executes is the
+    expert's with N(0, steer_noise^2) added to its normalised steering (clipped to [-1, 1]), drawn
+    from a generator seeded by the episode's reset seed, and the executed action is what is
+    recorded (so an episode still replays open loop). The expert decides from the state the
+    jitter led to, so the demonstrations show it steering back to its lane's centre; the noise
+    is independent of the state, so the recorded action's mean at a state is still the expert's.
+    """
     for name, v, lo in (("per_style", per_style, 1), ("seed", seed, 0), ("max_steps", max_steps, 1)):
         if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+    if isinstance(steer_noise, bool) or not isinstance(steer_noise, numbers.Real) or not 0 <= steer_noise <= 1:
+        raise ValueError(f"steer_noise must be a number in [0, 1], got {steer_noise!r}")
     seeds = np.random.SeedSequence(int(seed)).generate_state(len(styles) * int(per_style), dtype=np.uint32)
     env = make_env(max_steps)
     out = []
@@ -205,9 +216,12 @@ def record(per_style: int, seed: int, max_steps: int = MAX_STEPS, styles=STYLES)
                 ep_seed = int(seeds[m * int(per_style) + k])
                 obs, _ = env.reset(seed=ep_seed)
                 expert.reset(env)
+                jitter = np.random.default_rng(ep_seed)
                 frames, acts, rews, terms, truncs = [obs], [], [], [], []
                 while True:
                     action = expert(env)
+                    if steer_noise > 0:
+                        action[1] = np.clip(action[1] + steer_noise * jitter.standard_normal(), -1.0, 1.0)
                     obs, r, term, trunc, info = env.step(action.astype(np.float32))
                     frames.append(obs)
                     acts.append(action)

@@ -390,7 +390,8 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demos", help="record a built-in task's expert demonstrations: an .npz, or a Minari dataset "
                        "for a Gymnasium task (--out DATASET_ID)")
     d.add_argument("--env", default=DEFAULT_TASK)
-    d.add_argument("--expert", help="which of the task's experts (maze3: waypoint)")
+    d.add_argument("--expert", help="which of the task's experts (maze3: waypoint; highway-styles: idm-mobil, "
+                   "idm-mobil-jitter)")
     d.add_argument("--out", default="demos.npz", help="an .npz path, or (Gymnasium tasks) a Minari dataset id "
                    "such as maze3-waypoint-v0, written under MINARI_DATASETS_PATH")
     d.add_argument("--per-mode", type=int, help="episodes per mode (default: the task's demos_per_mode)")

@@ -33,7 +33,13 @@ from learner.data.tasks import gym as gym_task
 
 NAME = "highway-styles"
 MODE_NAMES = highway.STYLE_NAMES
-EXPERTS = ("idm-mobil",)
+STEER_NOISE = {"idm-mobil": 0.0, "idm-mobil-jitter": 0.1}
+"""Each expert's steering jitter (:func:`learner.data.highway.record`); the first is the task's
+own. With the jitter of 0.1 (2.25 degrees a step) the ego wanders 0.25-0.5 m off its lane's
+centre and is steered back, with no crash, lane change or style statistic changed in 20
+episodes a style; trained on, it did not teach the policy to keep its lane
+(docs/highway_2026-12-17.md, 2026-12-21), so it is not the default."""
+EXPERTS = tuple(STEER_NOISE)
 PERCENTILES = (5.0, 95.0)
 """A precise rollout's statistics lie within these percentiles of its style's held-out demonstrations."""
 ENV_ALONE_ACTIONS = "policy"
@@ -56,7 +62,7 @@ def spec(max_steps: int = highway.MAX_STEPS):
 def record_episodes(per_mode: int, seed: int, max_steps: int = highway.MAX_STEPS, expert: str = EXPERTS[0]):
     if expert not in EXPERTS:
         raise ConfigError(f"--expert {expert!r}: {NAME} has the experts {', '.join(EXPERTS)}")
-    return highway.record(per_mode, seed, max_steps)
+    return highway.record(per_mode, seed, max_steps, steer_noise=STEER_NOISE[expert])
 
 
 def from_episodes(episodes, source: str) -> gym_task.Recorded:
@@ -66,9 +72,10 @@ def from_episodes(episodes, source: str) -> gym_task.Recorded:
                              source=source, seeds=np.array([ep.seed for ep in episodes], dtype=np.int64))
 
 
-def record(per_mode: int, seed: int, max_steps: int = highway.MAX_STEPS) -> gym_task.Recorded:
-    return from_episodes(record_episodes(per_mode, seed, max_steps),
-                         f"recorded:{NAME}:seed={seed}:per_style={per_mode}")
+def record(per_mode: int, seed: int, max_steps: int = highway.MAX_STEPS, expert: str = EXPERTS[0]) -> gym_task.Recorded:
+    which = "" if expert == EXPERTS[0] else f":expert={expert}"
+    return from_episodes(record_episodes(per_mode, seed, max_steps, expert),
+                         f"recorded:{NAME}:seed={seed}:per_style={per_mode}{which}")
 
 
 # ---------------------------------------------------------------------------------------------
