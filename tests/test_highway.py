@@ -72,7 +72,12 @@ def test_fast_observation_equals_the_stock_one_bit_for_bit():
 def test_recorded_actions_replayed_open_loop_in_stock_highway_give_the_same_episode():
     """The expert draws no random numbers and the ego stays a plain Vehicle, so its recorded
     actions, replayed from the reset seed in a stock environment, give the same observations."""
-    episodes = highway.record(2, seed=5)
+    _assert_replays_open_loop(highway.record(2, seed=5))
+
+
+def _assert_replays_open_loop(episodes) -> None:
+    """Each episode's recorded actions, replayed from its reset seed in a stock environment, give
+    its recorded observations exactly."""
     env = _stock_env()
     try:
         for ep in episodes:
@@ -94,17 +99,7 @@ def test_a_jittered_expert_replays_open_loop_and_steers_back_to_its_lane():
     jit = highway.record(2, seed=5, styles=highway.STYLES[2:], steer_noise=0.1)
     again = highway.record(2, seed=5, styles=highway.STYLES[2:], steer_noise=0.1)
     assert all(np.array_equal(a.actions, b.actions) for a, b in zip(jit, again))
-    env = _stock_env()
-    try:
-        for ep in jit:
-            obs, _ = env.reset(seed=ep.seed)
-            got = [obs]
-            for a in ep.actions:
-                obs, *_ = env.step(a.astype(np.float32))
-                got.append(obs)
-            assert np.array_equal(np.stack(got).astype(np.float64), ep.observations)
-    finally:
-        env.close()
+    _assert_replays_open_loop(jit)
     for c, j in zip(clean, jit):
         assert c.seed == j.seed and not j.crashed and j.length == highway.MAX_STEPS
         y_c = c.observations[:, 0, 1] * highway.Y_RANGE
