@@ -219,6 +219,15 @@ def test_highway_styles_trains_evaluates_and_generates(tmp_path, capsys):
     assert res["heldout_label_agreement"] >= 2 / 3
     assert len(res["sample_statistics"]) == 6 and "percentiles" in res["precision_rule"]
     assert {"fig_highway_lane_speed.png", "fig_highway_strip.png"} <= set(res["figures"])
+    # the expert's own episodes judged as the samples are: recompute from a fresh recording
+    ref = res["expert_reference"]
+    assert ref["episodes"] == 6 and ref["record_seed"] not in (0, 1000003)
+    held = task.record(3, 1000003)            # the run's held-out set (eval_trajectories=9)
+    fresh = task.record(2, ref["record_seed"])
+    j = task.judge(fresh.observations, np.array([len(o) - 1 < highway.MAX_STEPS for o in fresh.observations]), held)
+    assert ref["precision"] == pytest.approx(float(np.mean(j.precise)))
+    assert ref["label_agreement"] == pytest.approx(float(np.mean(j.labels == fresh.modes)))
+    assert ref["mode_coverage"]["cautious"] == pytest.approx(float(np.mean(j.labels == 2)))
     assert main(["generate", str(run), "--samples", "3"]) == 0
     info = json.loads(capsys.readouterr().out)
     g = np.load(info["npz"])

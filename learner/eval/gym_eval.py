@@ -193,6 +193,8 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
     }
     if judged is not None:
         result.update(judged.extra)
+        if info.expert is not None:
+            result["expert_reference"] = _expert_reference(run, held, K, seed)
     names = info.mode_names or held.mode_names
     labels = None
     if judged is not None:
@@ -259,6 +261,28 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         result.update(_interpolation(run, codes[0], held.modes[wtraj], list(names), low, high, figures_dir,
                                      np.random.default_rng([seed, 2027])))
     return result
+
+
+def _expert_reference(run, held, samples: int, seed: int) -> dict:
+    """The expert's own episodes (as many a mode as make ``samples``, fresh reset seeds) judged as
+    the prior samples are: the precision, shares and crash rate the task's rule gives the process
+    that made the data."""
+    from learner.eval.evaluate import part_rng
+    info, spec, cfg = run.task.gym, run.task.spec, run.cfg
+    names = list(info.mode_names)
+    per_mode = max(1, -(-samples // len(names)))
+    rec_seed = int(part_rng(seed, "expert").integers(2**31))
+    while rec_seed in (cfg.demo_seed, cfg.heldout_seed):
+        rec_seed += 1
+    rec = info.expert(per_mode, rec_seed)
+    episodes = list(rec.observations)
+    ended = np.array([len(o) - 1 < spec.max_steps for o in episodes])
+    j = info.judge(episodes, ended, held)
+    labels = np.asarray(j.labels)
+    return {"episodes": len(episodes), "record_seed": rec_seed, "precision": float(np.mean(j.precise)),
+            "mode_coverage": {n: float(np.mean(labels == m)) for m, n in enumerate(names)},
+            "label_agreement": float(np.mean(labels == rec.modes)), "crash_rate": float(np.mean(ended)),
+            "precision_by_mode": {n: float(np.mean(j.precise[rec.modes == m])) for m, n in enumerate(names)}}
 
 
 def _interpolation(run, means, wmodes, names, low, high, figures_dir, rng) -> dict:

@@ -80,6 +80,11 @@ class GymTaskInfo:
     figures: Callable | None = None
     """``figures(out_dir, observations, labels, names, title) -> [paths]``: a task's own figures of
     rollouts, drawn beside the generic ones."""
+    expert: Callable | None = None
+    """``expert(per_mode, seed) -> Recorded``: fresh episodes of the expert that recorded the run's
+    demonstrations, which ``mmgail eval`` judges as it judges the prior samples (the precision and
+    shares the expert itself reaches under the task's rule); None where the task has no expert or
+    the demonstrations came from a file."""
 
     def episode_positions(self, spec: GymSpec, observations: np.ndarray) -> np.ndarray:
         """Positions of one episode's observations (finite rows only)."""

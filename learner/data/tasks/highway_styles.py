@@ -20,6 +20,7 @@ other cars, 40 steps at 5 Hz), learned from demonstrations and generated from th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -234,4 +235,5 @@ def load(cfg: TrainConfig, run_dir=None, *, log=print, must_have_manifold: bool 
         "and the held-out set")
     train = record(cfg.demos_per_mode, cfg.demo_seed, s.max_steps)
     held = record(max(1, math.ceil(cfg.eval_trajectories / len(MODE_NAMES))), cfg.heldout_seed, s.max_steps)
-    return gym_task.build_gym_task(cfg, s, train, held, info=INFO)
+    info = dataclasses.replace(INFO, expert=lambda per_mode, seed: record(per_mode, seed, s.max_steps))
+    return gym_task.build_gym_task(cfg, s, train, held, info=info)
