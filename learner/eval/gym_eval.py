@@ -244,9 +244,11 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         result["r_mse"] = acc_r.mean()
         result["r_mse_x1e3"] = acc_r.mean() * 1e3
         result["reconstruction_success"] = float(rec.success.mean())
-        rec_labels, _ = judge_rollouts(info, rec, held, spec.max_steps)
+        rec_labels, rec_judged = judge_rollouts(info, rec, held, spec.max_steps)
         if rec_labels is not None and held.modes is not None:   # does a held-out window's code keep its mode?
             result["reconstruction_mode_agreement"] = float(np.mean(rec_labels == held.modes[traj]))
+        if rec_judged is not None:      # precision at the data's own codes, against the prior's
+            result["reconstruction_precision"] = float(np.mean(rec_judged.precise))
         result["reconstructions_per_trajectory"] = RECONSTRUCTIONS
         result["reconstruction_starts"] = "recorded reset seeds" if seeds is not None else "fresh resets"
         wtraj = np.repeat(np.arange(n_gt), 8)
