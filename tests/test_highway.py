@@ -265,3 +265,8 @@ def test_reproduce_runs_the_comparison_models_on_highway_styles(tmp_path):
     ev = json.loads((tmp_path / "rep" / "gail-seed0" / "eval.json").read_text())
     assert 0 <= ev["crash_rate"] <= 1 and set(ev["mode_coverage"]) == {*highway.STYLE_NAMES, "none"}
     assert res["summary"]["gail"]["crash_rate"] == pytest.approx(ev["crash_rate"])
+    ref = ev["expert_reference"]                 # the expert's row: the same draw as every run's
+    assert res["expert_reference"] == ref
+    row = [ln for ln in (tmp_path / "rep" / "tables.md").read_text().splitlines() if ln.startswith("| the task's expert")]
+    assert row == [f"| the task's expert ({ref['episodes']} fresh episodes) | {ref['precision']:.2f} | "
+                   f"{1 - ref['crash_rate']:.2f} | {min(ref['mode_coverage'].values()):.2f} | {ref['crash_rate']:.2f} |"]

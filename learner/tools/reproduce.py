@@ -139,6 +139,11 @@ def markdown_tables(results: dict) -> str:
                 s = summ[m]
                 lines.append(f"| {LABELS[m]} | {_cell(s, 'precision', 2)} | {_cell(s, 'success', 2)} | "
                              f"{_cell(s, 'min_mode_share', 2)} |" + (f" {_cell(s, 'crash_rate', 2)} |" if crash else ""))
+        ref = results.get("expert_reference")
+        if ref:
+            lines.append(f"| the task's expert ({ref['episodes']} fresh episodes) | {ref['precision']:.2f} | "
+                         f"{1 - ref['crash_rate']:.2f} | {min(ref['mode_coverage'].values()):.2f} |"
+                         + (f" {ref['crash_rate']:.2f} |" if crash else ""))
     return "\n".join(lines) + "\n"
 
 
@@ -191,6 +196,10 @@ def reproduce(*, env: str, seeds: int, out: Path, sets: list[str], runtime: str 
                                                     "train_seconds", "checkpoint")} for r in rs]
                         for m, rs in runs.items()},
                "summary": summarize(env, runs)}
+    # the task's expert judged as the samples are: one draw, the same for every run (same held-out
+    # set, same evaluation seed)
+    results["expert_reference"] = next((r["expert_reference"] for rs in runs.values() for r in rs
+                                        if r.get("expert_reference")), None)
     atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
     atomic_write_text(out / "tables.md", markdown_tables(results))
     figs = [panels(out / "fig5_panels.png", seed0_dirs, "fig5_reconstruction.png", f"{env}: reconstructions"),
