@@ -96,11 +96,17 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                       "experts",
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 90),
                         ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide"),
-                        ("actor_gate", True)),
+                        ("actor_gate", True), ("disc_grad_penalty", 1.0)),
               why="The corrective term moves position histories; a Gymnasium observation is not one. 100 "
                   "episodes a style record in ~11 s; 30 held-out episodes a style give the 5th-95th percentile "
                   "ranges of the precision rule. A quick evaluation steps the simulator: off by default, as on "
-                  "maze3. The encoder hides episode constants, as on maze3 (highway-styles has none). " + _GATE_WHY),
+                  "maze3. The encoder hides episode constants, as on maze3 (highway-styles has none). Without "
+                  "a gradient penalty the discriminator ends at 0.94-0.98 accuracy and cautious codes' rollouts "
+                  "change lane; with a penalty of 1 (3 seeds each, 700 iterations) the crash rate fell from "
+                  "0.12 +- 0.02 to 0.04 +- 0.02, the smallest style's share rose from 0.14 to 0.19, precision "
+                  "from 0.45 to 0.51 (0.41 to 0.53 on 300 prior samples), at a cost in R-MSE (6.0e-3 to "
+                  "7.4e-3) and in a held-out code keeping its style (0.84 to 0.82); 3 was worse than 1 "
+                  "(docs/highway_2026-12-17.md). " + _GATE_WHY),
     TaskEntry(name="gym", module="gym", match="prefix",
               summary="any Gymnasium environment with a Box action, demonstrations from --demos (gym alone: the "
                       "environment the dataset records)",

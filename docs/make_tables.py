@@ -56,6 +56,12 @@ TABLES = (
         Row("before: the encoder saw the goal (`encoder_constants = keep`), 3,000 iterations", "results_maze3.json",
             "landed_defaults_part_streams"),
     ), ("s_mse", "r_mse", "precision", "success", "min_share")),
+    Table("highway", "highway-styles", (
+        Row("defaults (`disc_grad_penalty = 1`), 700 iterations", "results_highway_2026-12-21.json",
+            "disc_grad_penalty 1, 700 iterations (3 seeds)"),
+        Row("before: no gradient penalty, 700 iterations", "results_highway_2026-12-21.json",
+            "no gradient penalty (the defaults before 2026-12-21), 700 iterations (3 seeds)"),
+    ), ("precision", "min_share", "crash", "s_mse", "r_mse")),
     Table("motion", "motion", (
         Row("defaults (one seed so far)", "results_motion_2026-12-20.json", "defaults (2026-12-20)"),
         Row("the paper's configuration (`--config docs/paper.toml`)", "results_motion_2026-12-20.json",
@@ -64,10 +70,11 @@ TABLES = (
 )
 
 HEADERS = {"s_mse": "S-MSE ×1e-3", "r_mse": "R-MSE ×1e-3", "precision": "precision",
-           "success": "success", "min_share": "smallest mode share"}
+           "success": "success", "min_share": "smallest mode share", "crash": "crash rate"}
 FIELDS = {"s_mse": "s_mse_x1e3", "r_mse": "r_mse_x1e3", "precision": "precision", "success": "success",
-          "min_share": "min_mode_share"}
-WORST_IS_MAX = {"s_mse", "r_mse"}
+          "min_share": "min_mode_share", "crash": "crash_rate"}
+MSE_COLUMNS = {"s_mse", "r_mse"}      # shown with the table's digits; the rest with 2
+WORST_IS_MAX = {"s_mse", "r_mse", "crash"}
 
 
 def runs_of(row: Row) -> list[dict]:
@@ -80,7 +87,7 @@ def runs_of(row: Row) -> list[dict]:
 
 def summary(values: list[float], column: str, digits: int) -> str:
     """mean ± sample sd [worst seed]; one value as it is. A non-finite seed is shown, never dropped."""
-    fmt = f"{{:.{digits}f}}" if column in WORST_IS_MAX else "{:.2f}"
+    fmt = f"{{:.{digits}f}}" if column in MSE_COLUMNS else "{:.2f}"
     if any(v != v or v in (float("inf"), float("-inf")) for v in values):
         return "diverged (" + ", ".join(fmt.format(v) for v in values) + ")"
     if len(values) == 1:
