@@ -467,8 +467,8 @@ def test_reference_scores_and_heldout_self_precision_against_naive_loops():
          for g, h in zip(gts, held.positions)]
     assert got["s_mse_x1e3"] == pytest.approx(1e3 * np.mean(s), rel=1e-12)
     near = []
-    for i in range(3):
-        cand = moved(ref.positions[i], held.positions[i][0], len(gts[i]))
+    for i in range(3):      # the held-out lengths differ: the sample keeps its whole length
+        cand = moved(ref.positions[i], held.positions[i][0], len(ref.positions[i]))
         errs = [np.mean((g - fit(cand, len(g))) ** 2) for g in gts]
         near.append((int(np.argmin(errs)), min(errs)))
     assert got["precision"] == pytest.approx(np.mean([e < 2e-3 for _, e in near]))
@@ -489,3 +489,26 @@ def test_reference_scores_and_heldout_self_precision_against_naive_loops():
     # nearest others: 0 -> 1: (0 + 0.01) / 2 = 0.005; 1 -> 0: 0.005; 2 -> 1: (1 + 0.81) / 2 = 0.905
     hs = heldout_self_precision(g3, threshold=0.01)
     assert hs["share"] == pytest.approx(2 / 3) and hs["median_mse"] == pytest.approx(0.005)
+
+
+def test_reference_precision_keeps_the_whole_sample_where_lengths_differ():
+    """Two held-out trajectories from one start, a short one going up and a long one going right.
+    A copy of the long one, scored for the short one's start, matches the long one exactly when it
+    keeps its length; cut to the short one's length it would match neither."""
+    from common.demos import ExpertSet
+    from learner.eval.reference import score_reference
+    up = np.array([[0.0, 0.0], [0.0, 0.1], [0.0, 0.2]])
+    right = np.array([[0.0, 0.0], [0.1, 0.0], [0.2, 0.0], [0.3, 0.0], [0.4, 0.0], [0.5, 0.0]])
+    held = ExpertSet(positions=(up, right), actions=None, modes=np.array([0, 1]), mode_names=("up", "right"),
+                     env="custom", source="held")
+    ref = ExpertSet(positions=(right, up), actions=None, modes=None, mode_names=None, env="custom", source="ref")
+    low, high = np.array([0.0, 0.0]), np.array([1.0, 1.0])
+    gts = [p.copy() for p in held.positions]
+    got = score_reference(ref, held, gts, low, high, samples=2, threshold=1e-6, source="x")
+    assert got["precision"] == 1.0 and got["mode_coverage"] == {"up": 0.5, "right": 0.5}
+    # equal lengths: a sample is cut to the length of the trajectory whose start it uses, as before
+    held2 = ExpertSet(positions=(right[:3], up), actions=None, modes=np.array([0, 1]), mode_names=("a", "b"),
+                      env="custom", source="held")
+    got2 = score_reference(ref, held2, [p.copy() for p in held2.positions], low, high, samples=2, threshold=1e-6,
+                           source="x")
+    assert got2["precision"] == 1.0

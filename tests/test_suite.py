@@ -110,3 +110,32 @@ def test_a_start_from_code_run_generates_and_evaluates_from_each_codes_start(tmp
     assert main(["eval", str(run), "--samples", "6", "--no-figures"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert 0.0 <= res["precision"] <= 1.0 and res["mode_coverage"] is not None
+
+
+def test_eval_precision_samples_run_for_the_longest_heldout_length_on_ragged_data(tmp_path, capsys, monkeypatch):
+    """On a file of ragged trajectories (helices), eval's precision samples are run for the longest
+    held-out length and compared with each held-out trajectory over that one's length, not cut to
+    the length of the trajectory whose start they use; the held-out set scored against itself is
+    unchanged."""
+    from learner.eval import evaluate, scores
+    from learner.tools.cli import main
+    from tests.test_cli import TINY
+    data = tmp_path / "helices.npz"
+    assert main(["demos", "--suite", "helices", "--per-mode", "8", "--out", str(data)]) == 0
+    run = tmp_path / "run"
+    assert main(["train", "--env", str(data), "--out", str(run), "--iterations", "1", *TINY,
+                 "--set", "heldout_fraction=0.25"]) == 0
+    seen = []
+    real = scores.nearest_reference
+
+    def spy(samples, refs):
+        seen.append(([len(s) for s in samples], [len(r) for r in refs]))
+        return real(samples, refs)
+    monkeypatch.setattr(scores, "nearest_reference", spy)
+    capsys.readouterr()
+    assert main(["eval", str(run), "--samples", "6", "--no-figures"]) == 0
+    json.loads(capsys.readouterr().out)
+    samples, refs = seen[0]          # the first call: the prior samples against the held-out set
+    assert len(set(refs)) > 1 and samples == [max(refs)] * len(samples)
+    assert evaluate.ragged_heldout([np.zeros((3, 2)), np.zeros((4, 2))])
+    assert not evaluate.ragged_heldout([np.zeros((3, 2)), np.zeros((3, 2))])

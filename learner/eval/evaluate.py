@@ -14,6 +14,10 @@ its first point; one that stops early is padded with its last point.
   starts sample j where the training demonstration nearest its code starts instead, runs it
   for the longest held-out length, and compares it with each held-out trajectory over that
   trajectory's length (precision, mode coverage and ``generate`` alike).
+  Where the held-out trajectories differ in length (a user's ragged file), every precision
+  sample is likewise run for the longest held-out length and compared with each held-out
+  trajectory over that trajectory's length, not cut to the length of the one whose start it
+  uses; with equal lengths (circle, traffic) the two are the same.
 - silhouette: of encoder means of held-out windows, by mode label.
 - heldout_self_precision: the held-out trajectories scored as samples against the others (how
   the precision threshold fits the data); ``--reference FILE`` scores a file's trajectories as
@@ -298,6 +302,11 @@ def quick_evaluation(run: LoadedRun, *, seed: int) -> dict:
                             scored=cfg.eval_quick)
 
 
+def ragged_heldout(gts) -> bool:
+    """Whether the held-out trajectories differ in length (see the module docstring)."""
+    return len({len(g) for g in gts}) > 1
+
+
 def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int | None, seed: int,
                      figures_dir: Path | None, log, scored: int | None = None) -> dict:
     """``scored``: the quick evaluation's number of held-out trajectories for S-MSE and R-MSE
@@ -361,6 +370,16 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
         pos = scores.normalize(rollout_positions(nets, spec, z_prior[rest], starts[rest], steps, deterministic=det,
                                                  rng=rng), low, high)
         cover_samples = [scores.align(pos[i], len(gts[i])) for i in rest]
+    if ragged_heldout(gts) and not cfg.start_from_code and task.motion is None:
+        # held-out trajectories of several lengths: a precision sample is rolled out for the longest
+        # and compared with each held-out trajectory over that one's length, not cut to the length of
+        # the trajectory whose start it uses (a long mode's sample from a short one's start would
+        # otherwise miss however good it is; docs/users_data_2026-12-18.md, cause 2)
+        rest = np.arange(n_cover)
+        steps = max(len(g) for g in gts) - 1
+        cover_samples = list(scores.normalize(rollout_positions(nets, spec, z_prior[rest], starts[rest], steps,
+                                                                deterministic=det, rng=part_rng(seed, "precision")),
+                                              low, high))
     if cfg.start_from_code:      # precision samples start where their code's demonstration starts
         steps = max(len(g) for g in gts) - 1
         pos = rollout_positions(nets, spec, z_prior[:n_cover], code_starts(run, z_prior[:n_cover]), steps,

@@ -9,9 +9,11 @@ it is scored for starts, as every prior sample of the run does:
 
 - **S-MSE**: for each held-out trajectory, the smallest MSE over the first ``samples``
   reference trajectories (all of them translated to its start), averaged;
-- **precision**: reference trajectory i, translated to held-out trajectory i's start and cut to
-  its length, is precise when its MSE to the nearest held-out trajectory is under
-  ``eval_precision_mse``; the share per mode is by that nearest trajectory's label.
+- **precision**: reference trajectory i, translated to held-out trajectory i's start, is precise
+  when its MSE to the nearest held-out trajectory (over that trajectory's length) is under
+  ``eval_precision_mse``; the share per mode is by that nearest trajectory's label. It keeps its
+  whole length where the held-out trajectories differ in length, as a run's precision samples
+  then do, and is cut to held-out i's length where they are all alike.
 
 The reference order is the file's (the suite's files are already shuffled); no random draws.
 """
@@ -48,12 +50,13 @@ def score_reference(reference: ExpertSet, held: ExpertSet, gts: list[np.ndarray]
     ref = [np.asarray(r, dtype=np.float64) - r[0] for r in reference.positions[:samples]]   # each from its start
     starts = [np.asarray(p[0], dtype=np.float64) for p in held.positions]
     acc = scores.MinMseAccumulator(gts)
+    ragged = len({len(g) for g in gts}) > 1
     cover = []
     for i, start in enumerate(starts):
         moved = [scores.normalize(r + start, low, high) for r in ref]
         acc.update(np.full(len(moved), i), moved)
-        if i < len(moved) and not own_starts:
-            cover.append(scores.align(moved[i], len(gts[i])))
+        if i < len(moved) and not own_starts:     # cut to held-out i's length only where every one has it
+            cover.append(moved[i] if ragged else scores.align(moved[i], len(gts[i])))
     if own_starts:
         cover = [scores.normalize(r, low, high) for r in reference.positions[:min(samples, len(gts))]]
     nearest, mse = scores.nearest_reference(cover, gts)
