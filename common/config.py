@@ -243,11 +243,11 @@ class TrainConfig:
                                  "histories drift across the path per step back in time, in units of the mean "
                                  "length of an expert step (0 = the whole history shifted alike).", lo=0, hi=1000,
                                  area="algorithm")
-    corrective_lookahead: int = _f(1, "How many expert steps ahead the corrective term aims: its label is the move that "
-                                   "reaches the expert's position that many steps on in as many steps (the mean of "
-                                   "the next moves less offset / lookahead), so that its pull grows with the offset up "
-                                   "to about lookahead steps instead of saturating at one (an idea for the behaviour "
-                                   "between modes; 1 = the next position).", lo=1, hi=1000, area="algorithm")
+    corrective_gain: float = _f(1.0, "Gain of the corrective term's pull: its label is the move m - gain * delta, the "
+                                "expert's move less that share of the offset delta, so that below 1 the pull grows "
+                                "with the offset over about 1 / gain steps instead of turning straight back within "
+                                "one (an idea for the behaviour between modes; 1 = the step back to the expert's "
+                                "next position).", lo=0, lo_open=True, hi=1, area="algorithm")
     corrective_windows: int = _f(16, "Expert windows (for the codes) per joint step for the corrective term.",
                                  lo=1, hi=100000, area="algorithm")
     corrective_steps: int = _f(8, "Translated (s, a) steps drawn from each corrective window's trajectory.",

@@ -114,40 +114,25 @@ def test_displacement_tasks_clip_the_corrective_action():
     torch.testing.assert_close(out, torch.tensor([[0.05, -0.01, -0.05]]))
 
 
-def test_lookahead_moves_against_a_naive_loop():
-    """Each row's aim is the mean of its next L moves in its own trajectory, the last move repeated."""
-    from learner.algo.terms import lookahead_moves
-    rng = np.random.default_rng(3)
-    moves = rng.normal(size=(9, 2)).astype(np.float32)
-    offsets = np.array([0, 4, 5, 9])                      # trajectories of 4, 1 and 4 rows
-    got = lookahead_moves(moves, offsets, 3)
-    for lo, hi in zip(offsets[:-1], offsets[1:]):
-        for r in range(lo, hi):
-            want = sum(moves[min(r + k, hi - 1)].astype(np.float64) for k in range(3)) / 3
-            np.testing.assert_allclose(got[r], want, atol=1e-6)
-    np.testing.assert_array_equal(lookahead_moves(moves, offsets, 1), moves)
-
-
-def test_corrective_lookahead_labels_aim_lookahead_steps_on():
-    """With lookahead L the label is the unit vector of (mean of the next L moves) - offset / L, and
-    at offsets of several steps it turns away from the path far less than the one-step label."""
-    from learner.algo.terms import lookahead_moves
+def test_corrective_gain_labels_turn_back_by_a_share_of_the_offset():
+    """With gain g the label is the unit vector of m - g * delta (the term's NLL from it), and at
+    offsets of several steps it turns away from the path far less than the one-step label."""
     es = generate_experts("circle", per_mode=4, seed=1)
     spec = circle_spec()
     arrays = build_expert_arrays(es, window=4, history=spec.history)
     ctx = StepContext(nets=None, expert_states=torch.from_numpy(arrays.states),
                       expert_actions=torch.from_numpy(arrays.actions))
-    for L in (1, 5):
-        cfg = TrainConfig(demos_per_mode=4, corrective_coef=1.0, corrective_scale=6.0, corrective_lookahead=L,
+    cos = {}
+    for g in (1.0, 0.2):
+        cfg = TrainConfig(demos_per_mode=4, corrective_coef=1.0, corrective_scale=6.0, corrective_gain=g,
                           corrective_windows=3, corrective_steps=4, seed=2)
         learner = Learner(cfg, spec, arrays)
         term = next(t for t in learner.terms if t.name == "corrective")
         draw = term.draw(ExpertSampler(arrays, np.random.default_rng(0)), torch.Generator().manual_seed(0), 1)[0]
         ctx.nets = learner.nets
-        rows = draw["rows"].reshape(-1).numpy()
+        m = expert_moves(arrays, spec)[draw["rows"].reshape(-1).numpy()].astype(np.float64)
         d = term.offsets(draw, ctx).double().numpy()
-        aim = lookahead_moves(expert_moves(arrays, spec), arrays.step_offsets, L)[rows].astype(np.float64)
-        want = aim - d / L
+        want = m - g * d
         want /= np.linalg.norm(want, axis=1, keepdims=True)
         with torch.no_grad():       # the term's NLL, from these labels
             enc = learner.nets.encoder(draw["windows"])
@@ -158,9 +143,5 @@ def test_corrective_lookahead_labels_aim_lookahead_steps_on():
             log_std = learner.nets.policy.clamped_log_std().double()
             nll = ((u - means) ** 2 / (2 * torch.exp(2 * log_std)) + log_std + 0.5 * math.log(2 * math.pi)).sum(1)
         assert stats["loss/corrective_nll"].item() == pytest.approx(nll.mean().item(), rel=1e-4)
-        # large offsets turn the label far less than the one-step label would
-        one = expert_moves(arrays, spec)[rows].astype(np.float64) - d
-        one /= np.linalg.norm(one, axis=1, keepdims=True)
-        tangent = aim / np.linalg.norm(aim, axis=1, keepdims=True)
-        if L > 1:
-            assert (want * tangent).sum(1).mean() > (one * tangent).sum(1).mean() + 0.1
+        cos[g] = float((want * m / np.linalg.norm(m, axis=1, keepdims=True)).sum(1).mean())
+    assert cos[0.2] > cos[1.0] + 0.1

@@ -186,9 +186,11 @@ class CorrectiveTerm:
     delta across the path (N(0, (corrective_scale * mean expert step)^2 I) less its component
     along the step's move m), and asks for the action that moves the translated agent to the
     expert's next position: the move m - delta as the spec applies it (``direction``: its unit
-    vector; ``displacement``: clipped to max_action). With ``corrective_lookahead`` L > 1 it aims
-    at the expert's position L steps on instead: m is the mean of the next L moves and the label
-    m - delta / L, a pull that grows with the offset up to about L steps."""
+    vector; ``displacement``: clipped to max_action). With ``corrective_gain`` g < 1 the label is
+    m - g * delta: on the path it is the expert's move, and its turn back grows with the offset
+    over about 1 / g steps instead of saturating within one. (Aiming at the expert's position
+    several steps on instead cut the corners of curved paths: circle's small orbit came out at
+    radius 0.064 for 0.10, docs/interpolation_2026-12-21.md.)"""
 
     name = "corrective"
     needs_rollout = False
@@ -202,9 +204,7 @@ class CorrectiveTerm:
         self.rule, self.max_action = spec.action_rule, spec.max_action
         self.moves = torch.from_numpy(expert_moves(expert, spec))     # (M, dim), indexed by expert row
         self.move_length = self.moves.norm(dim=-1).mean()
-        self.lookahead = cfg.corrective_lookahead
-        self.aims = self.moves if self.lookahead == 1 else \
-            torch.from_numpy(lookahead_moves(self.moves.numpy(), expert.step_offsets, self.lookahead))
+        self.gain = cfg.corrective_gain
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
         idx, rows = sampler.trajectory_steps(self.windows * steps, self.steps)
@@ -243,9 +243,9 @@ class CorrectiveTerm:
     def loss(self, draw, enc, means, ctx):
         policy = ctx.nets.policy
         offsets = self.offsets(draw, ctx)
-        if self.lookahead > 1:
-            offsets = offsets / self.lookahead
-        target = corrective_actions(self.aims[draw["rows"].reshape(-1)] - offsets, self.rule, self.max_action)
+        if self.gain != 1.0:
+            offsets = self.gain * offsets
+        target = corrective_actions(self.moves[draw["rows"].reshape(-1)] - offsets, self.rule, self.max_action)
         nll = -losses.gaussian_log_prob(policy.act_norm(target), means, policy.clamped_log_std()).mean()
         return self.weight * nll, {"loss/corrective_nll": nll.detach()}
 
@@ -350,19 +350,6 @@ def corrective_actions(moves: torch.Tensor, rule: str, max_action: float) -> tor
     e1 = torch.zeros_like(moves)
     e1[..., 0] = 1.0
     return torch.where(norm < 1e-8, e1, moves / norm.clamp_min(1e-8))
-
-
-def lookahead_moves(moves: np.ndarray, step_offsets: np.ndarray, lookahead: int) -> np.ndarray:
-    """(M, dim): for each expert row, the mean of its own move and the next ``lookahead - 1`` of its
-    trajectory (the trajectory's last move repeated past its end): the average step toward the
-    expert's position ``lookahead`` steps on."""
-    out = np.empty_like(moves)
-    for lo, hi in zip(step_offsets[:-1], step_offsets[1:]):
-        seg = moves[lo:hi].astype(np.float64)
-        pad = np.concatenate([seg, np.repeat(seg[-1:], lookahead - 1, axis=0)])
-        csum = np.concatenate([np.zeros((1, seg.shape[1])), np.cumsum(pad, axis=0)])
-        out[lo:hi] = (csum[lookahead:lookahead + len(seg)] - csum[:len(seg)]) / lookahead
-    return out.astype(moves.dtype)
 
 
 def expert_moves(arrays: ExpertArrays, spec: KinematicSpec) -> np.ndarray:
