@@ -94,11 +94,13 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
     TaskEntry(name="highway-styles", module="highway_styles",
               summary="three driving styles (aggressive, polite, cautious) in highway-env traffic; IDM + MOBIL "
                       "experts",
-              defaults=(("corrective_coef", 0.0), ("demos_per_mode", 100), ("eval_trajectories", 90),
+              defaults=(("corrective_coef", 0.0), ("demos_per_mode", 300), ("eval_trajectories", 90),
                         ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide"),
                         ("actor_gate", True), ("disc_grad_penalty", 1.0)),
-              why="The corrective term moves position histories; a Gymnasium observation is not one. 100 "
-                  "episodes a style record in ~11 s; 30 held-out episodes a style give the 5th-95th percentile "
+              why="The corrective term moves position histories; a Gymnasium observation is not one. 300 "
+                  "episodes a style record in ~35 s; against 100 (3 seeds each, 700 iterations) they halved R-MSE "
+                  "(7.4e-3 to 4.0e-3) and raised a held-out code keeping its style from 0.82 to 0.87 on every "
+                  "seed, with precision as before (0.51 to 0.54). 30 held-out episodes a style give the 5th-95th percentile "
                   "ranges of the precision rule. A quick evaluation steps the simulator: off by default, as on "
                   "maze3. The encoder hides episode constants, as on maze3 (highway-styles has none). Without "
                   "a gradient penalty the discriminator ends at 0.94-0.98 accuracy and cautious codes' rollouts "
