@@ -117,7 +117,7 @@ def test_eval_precision_samples_run_for_the_longest_heldout_length_on_ragged_dat
     held-out length and compared with each held-out trajectory over that one's length, not cut to
     the length of the trajectory whose start they use; the held-out set scored against itself is
     unchanged."""
-    from learner.eval import evaluate, scores
+    from learner.eval import scores
     from learner.tools.cli import main
     from tests.test_cli import TINY
     data = tmp_path / "helices.npz"
@@ -137,5 +137,5 @@ def test_eval_precision_samples_run_for_the_longest_heldout_length_on_ragged_dat
     json.loads(capsys.readouterr().out)
     samples, refs = seen[0]          # the first call: the prior samples against the held-out set
     assert len(set(refs)) > 1 and samples == [max(refs)] * len(samples)
-    assert evaluate.ragged_heldout([np.zeros((3, 2)), np.zeros((4, 2))])
-    assert not evaluate.ragged_heldout([np.zeros((3, 2)), np.zeros((3, 2))])
+    assert scores.ragged([np.zeros((3, 2)), np.zeros((4, 2))])
+    assert not scores.ragged([np.zeros((3, 2)), np.zeros((3, 2))])

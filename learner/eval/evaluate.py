@@ -302,11 +302,6 @@ def quick_evaluation(run: LoadedRun, *, seed: int) -> dict:
                             scored=cfg.eval_quick)
 
 
-def ragged_heldout(gts) -> bool:
-    """Whether the held-out trajectories differ in length (see the module docstring)."""
-    return len({len(g) for g in gts}) > 1
-
-
 def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int | None, seed: int,
                      figures_dir: Path | None, log, scored: int | None = None) -> dict:
     """``scored``: the quick evaluation's number of held-out trajectories for S-MSE and R-MSE
@@ -325,6 +320,11 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
     latent = cfg.latent_dim
     det = cfg.eval_deterministic
     per_chunk = max(1, MAX_BATCH // K)
+    # held-out trajectories of several lengths: each precision sample is rolled out on its own for
+    # the longest and compared with each held-out trajectory over that one's length, not cut to the
+    # length of the trajectory whose start it uses (a long mode's sample from a short one's start
+    # would otherwise miss however good it is; docs/users_data_2026-12-18.md, cause 2)
+    whole = scores.ragged(gts) and not cfg.start_from_code and task.motion is None
 
     name = run.checkpoint.name if run.checkpoint is not None else "current weights"
     log(f"evaluating {name} (iteration {run.iteration}) on {n_gt} held-out trajectories x {K} samples")
@@ -360,21 +360,17 @@ def _evaluate_points(run: LoadedRun, *, trajectories: int | None, samples: int |
         for j, i in enumerate(ids):
             block = pos[j * K:(j + 1) * K]
             acc_s.update(np.full(K, c0 + j), block)
-            if scored is None and i < K and not cfg.start_from_code:
+            if scored is None and i < K and not cfg.start_from_code and not whole:
                 cover_samples.append(scores.align(block[i], len(gts[i])))
     s_mse = acc_s.mean()
     n_cover = min(K, n_gt)
-    if scored is not None and not cfg.start_from_code:      # quick: the precision samples on their own
+    if scored is not None and not cfg.start_from_code and not whole:   # quick: the precision samples on their own
         rest = np.arange(n_cover)
         steps = max(len(gts[i]) for i in rest) - 1
         pos = scores.normalize(rollout_positions(nets, spec, z_prior[rest], starts[rest], steps, deterministic=det,
                                                  rng=rng), low, high)
         cover_samples = [scores.align(pos[i], len(gts[i])) for i in rest]
-    if ragged_heldout(gts) and not cfg.start_from_code and task.motion is None:
-        # held-out trajectories of several lengths: a precision sample is rolled out for the longest
-        # and compared with each held-out trajectory over that one's length, not cut to the length of
-        # the trajectory whose start it uses (a long mode's sample from a short one's start would
-        # otherwise miss however good it is; docs/users_data_2026-12-18.md, cause 2)
+    if whole:
         rest = np.arange(n_cover)
         steps = max(len(g) for g in gts) - 1
         cover_samples = list(scores.normalize(rollout_positions(nets, spec, z_prior[rest], starts[rest], steps,

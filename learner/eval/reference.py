@@ -50,7 +50,7 @@ def score_reference(reference: ExpertSet, held: ExpertSet, gts: list[np.ndarray]
     ref = [np.asarray(r, dtype=np.float64) - r[0] for r in reference.positions[:samples]]   # each from its start
     starts = [np.asarray(p[0], dtype=np.float64) for p in held.positions]
     acc = scores.MinMseAccumulator(gts)
-    ragged = len({len(g) for g in gts}) > 1
+    ragged = scores.ragged(gts)
     cover = []
     for i, start in enumerate(starts):
         moved = [scores.normalize(r + start, low, high) for r in ref]

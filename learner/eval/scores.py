@@ -202,6 +202,11 @@ def denormalize(traj, low, high) -> np.ndarray:
     return arr * np.where(span == 0, 1.0, span) + lo
 
 
+def ragged(trajs: Sequence[np.ndarray]) -> bool:
+    """Whether the trajectories differ in length."""
+    return len({len(t) for t in trajs}) > 1
+
+
 def align(gen: np.ndarray, length: int) -> np.ndarray:
     """Truncate ``gen`` (T', d) to ``length`` points, or pad it with its last point."""
     arr = _as_traj(gen, "gen")
