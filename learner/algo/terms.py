@@ -242,10 +242,8 @@ class CorrectiveTerm:
 
     def loss(self, draw, enc, means, ctx):
         policy = ctx.nets.policy
-        offsets = self.offsets(draw, ctx)
-        if self.gain != 1.0:
-            offsets = self.gain * offsets
-        target = corrective_actions(self.moves[draw["rows"].reshape(-1)] - offsets, self.rule, self.max_action)
+        target = corrective_actions(self.moves[draw["rows"].reshape(-1)] - self.gain * self.offsets(draw, ctx),
+                                    self.rule, self.max_action)
         nll = -losses.gaussian_log_prob(policy.act_norm(target), means, policy.clamped_log_std()).mean()
         return self.weight * nll, {"loss/corrective_nll": nll.detach()}
 
