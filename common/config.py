@@ -157,6 +157,10 @@ class TrainConfig:
     log_std_init: float = _f(-0.5, "Initial log standard deviation of the Gaussian policy.",
                              lo=-10, hi=2, area="algorithm")
     log_std_min: float = _f(-5.0, "Lower clamp of the policy log standard deviation.", lo=-20, hi=0, area="algorithm")
+    policy_components: int = _f(1, "Gaussians in the policy: 1 = one diagonal Gaussian (the paper); K > 1 = a "
+                                "mixture of K with weights that depend on (s, z) and one shared log-std, for "
+                                "demonstrations that do one of two things from the same state (a lane change "
+                                "now or later).", lo=1, hi=16, area="algorithm")
     # --- PPO ----------------------------------------------------------------------------
     lr: float = _f(1e-4, "Adam step size of the joint policy+encoder optimizer.",
                    lo=0, lo_open=True, hi=1, area="algorithm")
@@ -354,7 +358,11 @@ class TrainConfig:
     eval_precision_mse: float = _f(1e-3, "Precision threshold: a prior sample counts as precise when its rollout "
                                    "is within this MSE (normalized coordinates) of some held-out demonstration.",
                                    lo=0, lo_open=True, hi=1, area="evaluation")
-    eval_deterministic: bool = _f(True, "Evaluate and generate with the policy mean (no action noise).",
+    eval_component: str = _f("sample", "With policy_components > 1, the component evaluation and generation "
+                             "act with: 'sample' (drawn by its weight, seeded) or 'likeliest'.",
+                             choices=("sample", "likeliest"), area="evaluation")
+    eval_deterministic: bool = _f(True, "Evaluate and generate with the policy mean, a mixture's with its "
+                                  "chosen component's mean (no action noise).",
                                   area="evaluation")
     eval_interpolation_codes: int = _f(11, "Codes on the segment between two modes' mean codes that `mmgail "
                                        "eval` rolls out per pair of modes (ends included) to measure how the "

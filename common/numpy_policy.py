@@ -37,6 +37,11 @@ class NumpyActorModel:
         self.log_std = weights["policy.log_std"]
         self.std = np.exp(self.log_std)
         self._policy = _layers(weights, "policy.net.")     # looked up once, not at every step
+        out = self._policy[-1][1].shape[0]     # the head: act_dim means, or K * (act_dim + 1) for K components
+        if out != act_dim and out % (act_dim + 1):
+            raise ValueError(f"policy head of {out} outputs fits neither one Gaussian nor a mixture over "
+                             f"{act_dim} action dimensions")
+        self.components = 1 if out == act_dim else out // (act_dim + 1)
         self._encoder = _layers(weights, "encoder.net.")
         mask = weights.get("encoder.obs_mask")      # columns the encoder does not see (0); absent: none
         self.enc_mask = None if mask is None or np.all(mask == 1.0) else np.asarray(mask, dtype=np.float32)
@@ -60,9 +65,34 @@ class NumpyActorModel:
         """Returns (raw actions, log-probs in the standardized space)."""
         x = np.concatenate([(obs - self.obs_mean) / self.obs_std, z], -1).astype(np.float32)
         mean = _np_mlp(self._policy, x)
+        if self.components > 1:
+            return self._act_mixture(mean, rng, deterministic)
         if deterministic or rng is None:
             u = mean
         else:
             u = mean + self.std * rng.standard_normal(mean.shape).astype(np.float32)
         logp = (-0.5 * ((u - mean) / self.std) ** 2 - self.log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return u * self.act_std + self.act_mean, logp.astype(np.float32)
+
+    def _act_mixture(self, out: np.ndarray, rng: np.random.Generator | None, deterministic: bool
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """A mixture head's action: a component drawn by its weight (the likeliest one without
+        ``rng``), its mean plus noise unless ``deterministic``; the log-prob is the mixture's."""
+        k, a, n = self.components, self.act_dim, out.shape[0]
+        means = out[:, : k * a].reshape(n, k, a)
+        logits = out[:, k * a:].astype(np.float64)
+        log_w = logits - logits.max(-1, keepdims=True)
+        log_w -= np.log(np.exp(log_w).sum(-1, keepdims=True))
+        if rng is None:
+            pick = log_w.argmax(-1)
+        else:
+            cum = np.exp(log_w).cumsum(-1)
+            pick = np.minimum((rng.random(n)[:, None] * cum[:, -1:] >= cum).sum(-1), k - 1)
+        u = means[np.arange(n), pick]
+        if not deterministic and rng is not None:
+            u = u + self.std * rng.standard_normal(u.shape).astype(np.float32)
+        comp = (-0.5 * ((u[:, None, :] - means) / self.std) ** 2 - self.log_std
+                - 0.5 * math.log(2 * math.pi)).sum(-1) + log_w
+        top = comp.max(-1)
+        logp = top + np.log(np.exp(comp - top[:, None]).sum(-1))
         return u * self.act_std + self.act_mean, logp.astype(np.float32)

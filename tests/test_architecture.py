@@ -70,12 +70,12 @@ def test_batched_joint_step_equals_separate_passes():
     cv, co = draws["cvae"], draws["contrastive"]
     mu_p, lv_p = nets.encoder(windows)
     z_sep = reparameterize(mu_p, lv_p, eps)
-    mean_sep = nets.policy.normalized_mean(obs, z_sep)
+    mean_sep = nets.policy.head(obs, z_sep)
     vmu, vlv = nets.encoder(cv["windows"])
     vz = reparameterize(vmu, vlv, cv["noise"])
     rows = cv["rows"]
     flat = rows.reshape(-1)
-    vmean = nets.policy.normalized_mean(S[flat], vz.repeat_interleave(rows.shape[1], dim=0))
+    vmean = nets.policy.head(S[flat], vz.repeat_interleave(rows.shape[1], dim=0))
     logp = losses.gaussian_log_prob(nets.policy.act_norm(A[flat]), vmean, nets.policy.clamped_log_std())
     cvae, _ = losses.cvae_loss(logp.view(rows.shape), vmu, vlv, cfg.kl_coef)
     m1, _ = nets.encoder(co["windows"][:cfg.sia_pairs])
@@ -89,7 +89,7 @@ def test_batched_joint_step_equals_separate_passes():
     cr = draws["corrective"]
     c_enc = nets.encoder(cr["windows"])
     c_obs, c_z = term.policy_rows(cr, c_enc, ctx)
-    corrective, _ = term.loss(cr, c_enc, nets.policy.normalized_mean(c_obs, c_z), ctx)   # weighted
+    corrective, _ = term.loss(cr, c_enc, nets.policy.head(c_obs, c_z), ctx)   # weighted
     total_sep = (cfg.vae_coef * cvae + cfg.sia_coef * sia + cfg.mmd_coef * mmd + corrective
                  + surrogate(z_sep, mean_sep))
     nets.zero_grad(set_to_none=True)

@@ -73,7 +73,7 @@ def test_blend_loss_against_a_naive_loop():
                       expert_actions=torch.from_numpy(arrays.actions))
     with torch.no_grad():
         obs, z = term.policy_rows(draw, None, ctx)
-        loss, stats = term.loss(draw, None, nets.policy.normalized_mean(obs, z), ctx)
+        loss, stats = term.loss(draw, None, nets.policy.head(obs, z), ctx)
         total, n = 0.0, 0
         for p in range(5):
             ca, cb = draw["ends"][0, p].double(), draw["ends"][1, p].double()
@@ -83,7 +83,7 @@ def test_blend_loss_against_a_naive_loop():
             assert 0.0 <= a <= 1.0
             for j in range(term.STATES):
                 s = torch.from_numpy(arrays.states[int(draw["rows"][p, j])])[None]
-                mu = lambda code: nets.policy.normalized_mean(s, code.float()[None])[0].double()   # noqa: E731
+                mu = lambda code: nets.policy.head(s, code.float()[None])[0].double()   # noqa: E731
                 target = (1 - a) * mu(ca) + a * mu(cb)
                 total += float(((mu((1 - a) * ca + a * cb) - target) ** 2).sum())
                 n += 1

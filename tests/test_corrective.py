@@ -60,7 +60,7 @@ def test_corrective_loss_against_a_naive_loop():
     with torch.no_grad():
         enc = nets.encoder(draw["windows"])
         obs, z = term.policy_rows(draw, enc, ctx)
-        means = nets.policy.normalized_mean(obs, z)
+        means = nets.policy.head(obs, z)
         loss, stats = term.loss(draw, enc, means, ctx)
         scale = 1.5 * float(np.linalg.norm(expert_moves(arrays, spec), axis=1).mean())
         log_std = nets.policy.clamped_log_std().double()
@@ -82,7 +82,7 @@ def test_corrective_loss_against_a_naive_loop():
                 torch.testing.assert_close(z[k], zw, atol=1e-6, rtol=0)
                 target = (m - d) / (m - d).norm()
                 u = nets.policy.act_norm(target.float()).double()
-                mu = nets.policy.normalized_mean(s.float()[None], zw[None])[0].double()
+                mu = nets.policy.head(s.float()[None], zw[None])[0].double()
                 nll += float(((u - mu) ** 2 / (2 * torch.exp(2 * log_std)) + log_std + 0.5 * math.log(2 * math.pi)).sum())
                 k += 1
     assert stats["loss/corrective_nll"].item() == pytest.approx(nll / 12, rel=1e-4)
@@ -137,7 +137,7 @@ def test_corrective_gain_labels_turn_back_by_a_share_of_the_offset():
         with torch.no_grad():       # the term's NLL, from these labels
             enc = learner.nets.encoder(draw["windows"])
             obs, z = term.policy_rows(draw, enc, ctx)
-            means = learner.nets.policy.normalized_mean(obs, z).double()
+            means = learner.nets.policy.head(obs, z).double()
             _, stats = term.loss(draw, enc, means.float(), ctx)
             u = learner.nets.policy.act_norm(torch.from_numpy(want).float()).double()
             log_std = learner.nets.policy.clamped_log_std().double()

@@ -100,12 +100,12 @@ class JointStep:
         cfg, nets = self.state.cfg, self.state.nets
         rep_loss, stats, z, mean = self.joint_forward(draws, mb)
         log_std = nets.policy.clamped_log_std()
-        logp_new = losses.gaussian_log_prob(nets.policy.act_norm(mb["actions"]), mean, log_std)
+        logp_new = nets.policy.log_prob_normalized(nets.policy.act_norm(mb["actions"]), mean, log_std)
         adv = mb["adv"]
         if cfg.normalize_advantages and adv.shape[0] > 1:
             adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         pg_loss, pst = losses.ppo_clip_loss(logp_new, mb["logp_old"], adv, cfg.clip)
-        entropy = losses.gaussian_entropy(log_std)
+        entropy = losses.gaussian_entropy(log_std)   # of a mixture: its components' (a lower bound)
         loss = pg_loss - cfg.ent_coef * entropy + rep_loss
         v_loss = losses.value_loss(nets.value(mb["obs"], z.detach()), mb["returns"])
         stats = {**stats, "loss/ppo": pg_loss.detach(), "loss/entropy": entropy.detach(),
@@ -311,6 +311,6 @@ def _batched_policy_means(nets: Nets, rows: dict[str, tuple[torch.Tensor, torch.
     """One policy pass over named (obs, z) row groups; standardized means split back by name."""
     if not rows:
         return {}
-    means = nets.policy.normalized_mean(torch.cat([o for o, _ in rows.values()]),
+    means = nets.policy.head(torch.cat([o for o, _ in rows.values()]),
                                         torch.cat([z for _, z in rows.values()]))
     return dict(zip(rows, means.split([len(o) for o, _ in rows.values()])))

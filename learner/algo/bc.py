@@ -11,7 +11,6 @@ import time
 import torch
 
 from common.gaussian import gaussian_kl_standard, reparameterize
-from learner.algo import losses
 from learner.algo.steps import _clip_step, _max_norm
 
 
@@ -21,8 +20,7 @@ def prior_nll(state) -> tuple[torch.Tensor, torch.Tensor, dict]:
     es, ea, _ = state.sampler.expert_steps(cfg.bc_batch)
     obs, act = torch.from_numpy(es), torch.from_numpy(ea)
     z = torch.randn((len(obs), cfg.latent_dim), generator=state.gen)
-    nll = -losses.gaussian_log_prob(policy.act_norm(act), policy.normalized_mean(obs, z),
-                                    policy.clamped_log_std()).mean()
+    nll = -policy.log_prob_normalized(policy.act_norm(act), policy.head(obs, z)).mean()
     return nll, nll, {}
 
 
@@ -36,9 +34,8 @@ def trajectory_cvae(state) -> tuple[torch.Tensor, torch.Tensor, dict]:
     mu, logvar = nets.traj_encoder(obs, act, lens)
     z = reparameterize(mu, logvar, torch.randn(mu.shape, generator=state.gen))
     mask = torch.arange(obs.shape[1])[None, :] < lens[:, None]
-    logp = losses.gaussian_log_prob(nets.policy.act_norm(act[mask]),
-                                    nets.policy.normalized_mean(obs[mask], z.repeat_interleave(lens, dim=0)),
-                                    nets.policy.clamped_log_std())
+    logp = nets.policy.log_prob_normalized(nets.policy.act_norm(act[mask]),
+                                           nets.policy.head(obs[mask], z.repeat_interleave(lens, dim=0)))
     nll = -logp.mean()
     kl = gaussian_kl_standard(mu, logvar).mean()
     return nll + cfg.kl_coef * kl, nll, {"loss/cvae_kl": float(kl.detach()), "bc/trajectories": float(len(traj))}

@@ -1,6 +1,7 @@
 """Networks of mmgail (paper appendix B): 3-layer MLPs with 128 hidden units and ReLU.
 
-- :class:`Policy`: diagonal Gaussian pi(a | s, z) with a learned, state-independent log-std.
+- :class:`Policy`: diagonal Gaussian pi(a | s, z) with a learned, state-independent log-std (or a
+  mixture of such Gaussians, ``policy_components``).
 - :class:`ValueNet`: V(s, z), the discriminator's shape without the sigmoid.
 - :class:`Discriminator`: D(s, a | z), the probability that (s, a) comes from the EXPERT
   (``logits_expert_is_high``), with a VAIL Gaussian bottleneck or, as a switch, plain GAIL.
@@ -22,6 +23,7 @@ from torch import nn
 
 from common.gaussian import clamp_logvar, gaussian_kl_standard, reparameterize
 from common.models import ModelSpec
+from learner.algo.losses import gaussian_log_prob
 
 
 def mlp(inp: int, hidden: int, out: int, layers: int = 3) -> nn.Sequential:
@@ -65,32 +67,100 @@ class Dims:
 
 
 class Policy(nn.Module):
+    """pi(a | s, z) over STANDARDIZED actions: a diagonal Gaussian (``components = 1``, the
+    paper's) or a mixture of ``components`` Gaussians with state- and code-dependent weights and one
+    shared, state-independent log-std. The head's output (:meth:`head`) is the Gaussian's mean, or
+    the K means followed by the K weight logits.
+
+    A mixture can be two-valued at a state: where the demonstrations do either of two things from
+    states the policy cannot tell apart (a lane change now or a step later), one Gaussian puts its
+    mean between them, a small steer at every step that no demonstration makes."""
+
     def __init__(self, dims: Dims, obs_norm: Normalizer, act_norm: Normalizer, *,
-                 log_std_init: float, log_std_min: float) -> None:
+                 log_std_init: float, log_std_min: float, components: int = 1, pick: str = "sample") -> None:
         super().__init__()
+        if components < 1:
+            raise ValueError(f"policy components={components}; expected at least 1")
+        if pick not in ("sample", "likeliest"):
+            raise ValueError(f"policy pick={pick!r}; expected 'sample' or 'likeliest'")
+        self.pick = pick
         self.obs_norm, self.act_norm = obs_norm, act_norm
-        self.net = mlp(dims.obs_dim + dims.latent_dim, dims.hidden, dims.act_dim)
+        self.components, self.act_dim = int(components), dims.act_dim
+        out = dims.act_dim if components == 1 else components * (dims.act_dim + 1)
+        self.net = mlp(dims.obs_dim + dims.latent_dim, dims.hidden, out)
         self.log_std = nn.Parameter(torch.full((dims.act_dim,), float(log_std_init)))
         self.log_std_min = float(log_std_min)
 
     def clamped_log_std(self) -> torch.Tensor:
         return self.log_std.clamp(min=self.log_std_min, max=2.0)
 
-    def distribution(self, obs: torch.Tensor, z: torch.Tensor) -> torch.distributions.Normal:
-        """Gaussian over STANDARDIZED actions."""
-        mean = self.net(torch.cat([self.obs_norm(obs), z], dim=-1))
-        return torch.distributions.Normal(mean, self.clamped_log_std().exp().expand_as(mean), validate_args=False)
-
-    def normalized_mean(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """The Gaussian's mean in the standardized action space."""
+    def head(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """The head's output at (s, z): the standardized mean, or K means then K logits."""
         return self.net(torch.cat([self.obs_norm(obs), z], dim=-1))
+
+    def split(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """A mixture head's output as (means (..., K, act_dim), log-weights (..., K))."""
+        k, a = self.components, self.act_dim
+        return out[..., : k * a].reshape(*out.shape[:-1], k, a), torch.log_softmax(out[..., k * a:], dim=-1)
+
+    def log_prob_normalized(self, u: torch.Tensor, out: torch.Tensor, log_std: torch.Tensor | None = None
+                            ) -> torch.Tensor:
+        """log pi(u) of standardized actions ``u`` under the head's output ``out``, summed over
+        action dimensions; ``log_std``: :meth:`clamped_log_std`, when the caller has it already."""
+        log_std = self.clamped_log_std() if log_std is None else log_std
+        if self.components == 1:
+            return gaussian_log_prob(u, out, log_std)
+        means, log_w = self.split(out)
+        return torch.logsumexp(log_w + gaussian_log_prob(u.unsqueeze(-2), means, log_std), dim=-1)
+
+    def mixture_mean(self, out: torch.Tensor) -> torch.Tensor:
+        """The policy's expected standardized action under the head's output ``out``."""
+        if self.components == 1:
+            return out
+        means, log_w = self.split(out)
+        return (log_w.exp().unsqueeze(-1) * means).sum(-2)
+
+    def distribution(self, obs: torch.Tensor, z: torch.Tensor) -> torch.distributions.Normal:
+        """The Gaussian over STANDARDIZED actions (one component only)."""
+        if self.components != 1:
+            raise ValueError("Policy.distribution is the one-Gaussian policy's; a mixture has no single Normal")
+        mean = self.head(obs, z)
+        return torch.distributions.Normal(mean, self.clamped_log_std().exp().expand_as(mean), validate_args=False)
 
     def log_prob(self, obs: torch.Tensor, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """log pi(a | s, z) of raw actions, summed over action dimensions (standardized space)."""
-        return self.distribution(obs, z).log_prob(self.act_norm(actions)).sum(-1)
+        return self.log_prob_normalized(self.act_norm(actions), self.head(obs, z))
 
     def mean_action(self, obs: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        return self.act_norm.inverse(self.net(torch.cat([self.obs_norm(obs), z], dim=-1)))
+        """The raw action of the Gaussian's mean; of a mixture, its likeliest component's mean."""
+        out = self.head(obs, z)
+        if self.components != 1:
+            means, log_w = self.split(out)
+            out = means[torch.arange(len(out)), log_w.argmax(-1)]
+        return self.act_norm.inverse(out)
+
+    def act(self, obs: torch.Tensor, z: torch.Tensor, *, deterministic: bool, rng: np.random.Generator
+            ) -> torch.Tensor:
+        """Raw actions for evaluation and generation. One Gaussian: its mean (``deterministic``) or
+        a sample. A mixture: a component drawn by its weight from ``rng`` (``pick = "sample"``) or
+        the likeliest one (``"likeliest"``), then its mean (``deterministic``) or a sample of it: the
+        choice between components is behaviour, the noise within one is not."""
+        if self.components == 1:
+            if deterministic:
+                return self.mean_action(obs, z)
+            return self.act_norm.inverse(self.distribution(obs, z).sample())
+        means, log_w = self.split(self.head(obs, z))
+        if self.pick == "likeliest":
+            pick = log_w.argmax(-1)
+        else:
+            cum = log_w.detach().exp().cumsum(-1).numpy()
+            draw = rng.random(len(cum))[:, None] * cum[:, -1:]
+            pick = torch.from_numpy(np.minimum((draw >= cum).sum(-1), self.components - 1))
+        u = means[torch.arange(len(means)), pick]
+        if not deterministic:
+            noise = torch.from_numpy(rng.standard_normal(u.shape).astype(np.float32))
+            u = u + self.clamped_log_std().exp() * noise
+        return self.act_norm.inverse(u)
 
 
 class ValueNet(nn.Module):
@@ -222,14 +292,15 @@ class Nets(nn.Module):
     """
 
     def __init__(self, dims: Dims, *, obs_mean, obs_std, act_mean, act_std, log_std_init: float,
-                 log_std_min: float, disc_kind: str, vail_dim: int, model: ModelSpec,
+                 log_std_min: float, policy_components: int = 1, policy_pick: str = "sample", disc_kind: str, vail_dim: int, model: ModelSpec,
                  gru_hidden: int = 128, encoder_hidden_columns: tuple[int, ...] = ()) -> None:
         super().__init__()
         self.dims = dims
         self.spec = model
         obs_norm = Normalizer(obs_mean, obs_std)
         act_norm = Normalizer(act_mean, act_std)
-        self.policy = Policy(dims, obs_norm, act_norm, log_std_init=log_std_init, log_std_min=log_std_min)
+        self.policy = Policy(dims, obs_norm, act_norm, log_std_init=log_std_init, log_std_min=log_std_min,
+                             components=policy_components, pick=policy_pick)
         self.value = ValueNet(dims, obs_norm)
         self.disc = Discriminator(dims, obs_norm, act_norm, kind=disc_kind, bottleneck=vail_dim)
         self.encoder = Encoder(dims, obs_norm, act_norm, encoder_hidden_columns)

@@ -23,7 +23,8 @@ def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> N
                 window=cfg.window, hidden=cfg.hidden)
     return Nets(dims, obs_mean=expert.states.mean(0), obs_std=expert.states.std(0),
                 act_mean=expert.actions.mean(0), act_std=expert.actions.std(0),
-                log_std_init=cfg.log_std_init, log_std_min=cfg.log_std_min,
+                log_std_init=cfg.log_std_init, log_std_min=cfg.log_std_min, policy_components=cfg.policy_components,
+                policy_pick=cfg.eval_component,
                 disc_kind=cfg.discriminator, vail_dim=cfg.vail_dim, model=model_spec(cfg.model),
                 gru_hidden=cfg.gru_hidden, encoder_hidden_columns=encoder_hidden_columns(cfg, expert))
 

@@ -90,7 +90,7 @@ class CvaeTerm:
     def loss(self, draw, enc, means, ctx):
         policy = ctx.nets.policy
         acts = policy.act_norm(ctx.expert_actions[draw["rows"].reshape(-1)])
-        logp = losses.gaussian_log_prob(acts, means, policy.clamped_log_std()).view(draw["rows"].shape)
+        logp = policy.log_prob_normalized(acts, means).view(draw["rows"].shape)
         vae, st = losses.cvae_loss(logp, enc[0], enc[1], self.kl_coef)
         return self.weight * vae, {"loss/cvae_nll": st["nll"], "loss/cvae_kl": st["kl"]}
 
@@ -244,7 +244,7 @@ class CorrectiveTerm:
         policy = ctx.nets.policy
         target = corrective_actions(self.moves[draw["rows"].reshape(-1)] - self.gain * self.offsets(draw, ctx),
                                     self.rule, self.max_action)
-        nll = -losses.gaussian_log_prob(policy.act_norm(target), means, policy.clamped_log_std()).mean()
+        nll = -policy.log_prob_normalized(policy.act_norm(target), means).mean()
         return self.weight * nll, {"loss/corrective_nll": nll.detach()}
 
 
@@ -333,6 +333,7 @@ class BlendTerm:
         return self.states(draw, ctx).repeat(3, 1), codes
 
     def loss(self, draw, enc, means, ctx):
+        means = ctx.nets.policy.mixture_mean(means)     # a mixture's expected action
         at_a, at_b, between = means.view(3, self.pairs, self.STATES, -1)
         alpha = draw["alpha"][:, :, None]
         err = (between - (1.0 - alpha) * at_a - alpha * at_b).pow(2).sum(-1).mean()

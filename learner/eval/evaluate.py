@@ -127,11 +127,7 @@ def rollout_positions(nets: Nets, spec: KinematicSpec, z: np.ndarray, starts: np
     zt = torch.as_tensor(z, dtype=torch.float32)
     for t in range(steps):
         o = torch.from_numpy(obs)
-        if deterministic:
-            a = nets.policy.mean_action(o, zt)
-        else:
-            dist = nets.policy.distribution(o, zt)
-            a = nets.policy.act_norm.inverse(dist.sample())
+        a = nets.policy.act(o, zt, deterministic=deterministic, rng=rng)
         obs, done = env.step(a.numpy().astype(np.float64))
         pos = env.position
         out[:, t + 1] = np.where(alive[:, None], pos, out[:, t])

@@ -104,10 +104,7 @@ def _rollout_batch(nets, spec, z, rng, deterministic, seeds, steps, positions=No
         zt = torch.from_numpy(z)
         for t in range(steps):
             o = torch.from_numpy(obs)
-            if deterministic:
-                a = nets.policy.mean_action(o, zt)
-            else:
-                a = nets.policy.act_norm.inverse(nets.policy.distribution(o, zt).sample())
+            a = nets.policy.act(o, zt, deterministic=deterministic, rng=rng)
             a = a.numpy().astype(np.float64)
             obs, done = env.step(a)
             A[alive, t] = a[alive]
