@@ -273,7 +273,7 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
     import torch
     from actors.worker import RolloutWorker
     from learner.algo import losses
-    from learner.algo.losses import gaussian_entropy, gaussian_log_prob
+    from learner.algo.losses import gaussian_entropy
     torch.set_num_threads(cfg.torch_threads)
     task, expert, state = _setup(cfg)
     policy, value = state.nets.policy, state.nets.value
@@ -304,7 +304,7 @@ def bench_ppo(cfg: TrainConfig, seconds: float) -> dict:
             for s in range(0, N, cfg.minibatch):
                 mb = perm[s:s + cfg.minibatch]
                 log_std = policy.clamped_log_std()
-                logp = gaussian_log_prob(policy.act_norm(act[mb]), policy.head(obs[mb], z[mb]), log_std)
+                logp = policy.log_prob_normalized(policy.act_norm(act[mb]), policy.head(obs[mb], z[mb]), log_std)
                 a = (adv[mb] - adv[mb].mean()) / (adv[mb].std() + 1e-8)
                 pg, _ = losses.ppo_clip_loss(logp, logp_old[mb], a, cfg.clip)
                 loss = pg - cfg.ent_coef * gaussian_entropy(log_std) + losses.value_loss(value(obs[mb], z[mb]), ret[mb])
