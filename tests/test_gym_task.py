@@ -13,6 +13,7 @@ import torch
 
 from conftest import pendulum_demos
 from learner.tools.cli import main
+from learner.eval import gym_eval
 
 pytest.importorskip("gymnasium_robotics")
 pytest.importorskip("minari")
@@ -57,13 +58,28 @@ def test_gym_env_from_an_npz_trains_evaluates_and_generates(tmp_path, capsys):
     assert list(g["lengths"]) == [12, 12, 12]                   # Pendulum only ends by its time limit
 
 
-def test_maze3_trains_and_reports_routes_success_and_positions(tmp_path, capsys):
+def test_maze3_trains_and_reports_routes_success_and_positions(tmp_path, capsys, monkeypatch):
     run = tmp_path / "maze"
     assert main(["train", "--env", "maze3", "--iterations", "2", "--out", str(run), "--set", "demos_per_mode=2",
                  "--set", "eval_trajectories=3", *TINY]) == 0
     capsys.readouterr()
+    calls = []
+    real = gym_eval.rollout_gym
+
+    def spy(nets, spec, z, **kw):
+        calls.append((np.array(z), kw.get("seeds")))
+        return real(nets, spec, z, **kw)
+    monkeypatch.setattr(gym_eval, "rollout_gym", spy)
     assert main(["eval", str(run), "--samples", "5"]) == 0
     res = json.loads(capsys.readouterr().out)
+    # code transfer: the reconstructions' first code of each held-out trajectory, from fresh resets
+    rec = [c for c in calls if c[1] is not None and len(c[0]) == 3 * gym_eval.RECONSTRUCTIONS]
+    tra = [c for c in calls if c[1] is None and len(c[0]) == 3]
+    assert len(rec) == 1 and len(tra) == 1
+    np.testing.assert_array_equal(tra[0][0], rec[0][0][::gym_eval.RECONSTRUCTIONS])
+    ct = res["code_transfer"]
+    assert ct["rollouts"] == 3 and ct["starts"] == "fresh resets"
+    assert ct["mode_agreement"] * 3 == pytest.approx(round(ct["mode_agreement"] * 3))
     assert set(res["mode_coverage"]) == {"top", "middle", "bottom", "none"}
     assert sum(res["mode_coverage"].values()) == pytest.approx(1.0)
     assert res["heldout_label_agreement"] == 1.0        # the route labeller agrees with the recorded routes

@@ -218,6 +218,8 @@ def test_highway_styles_trains_evaluates_and_generates(tmp_path, capsys):
     assert res["success"] == pytest.approx(1 - res["crash_rate"])
     assert res["heldout_label_agreement"] >= 2 / 3
     assert 0 <= res["reconstruction_precision"] <= 1
+    ct = res["code_transfer"]      # the held-out codes from fresh resets, judged as the samples are
+    assert ct["rollouts"] == 9 and 0 <= ct["precision"] <= 1 and 0 <= ct["crash_rate"] <= 1
     assert len(res["sample_statistics"]) == 6 and "percentiles" in res["precision_rule"]
     assert {"fig_highway_lane_speed.png", "fig_highway_strip.png"} <= set(res["figures"])
     # the expert's own episodes judged as the samples are: recompute from a fresh recording

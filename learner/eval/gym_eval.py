@@ -16,6 +16,10 @@ demonstrations for the MSE scores, as on the kinematic tasks.
 - R-MSE (models with an encoder): for each held-out trajectory, ``RECONSTRUCTIONS`` codes from
   q(z | a random window of it), rolled out from the reset seed it was recorded with where known;
   the closest counts.
+- Code transfer (models with an encoder, tasks that record reset seeds): one of those codes per
+  held-out trajectory rolled out from a fresh reset instead (``code_transfer``): the share that
+  keep their trajectory's mode, and the share judged precise. A gap to the reconstructions' own
+  numbers says the codes also carry their episode's situation, which a prior sample does not meet.
 """
 
 from __future__ import annotations
@@ -248,6 +252,8 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
             result["reconstruction_precision"] = float(np.mean(rec_judged.precise))
         result["reconstructions_per_trajectory"] = RECONSTRUCTIONS
         result["reconstruction_starts"] = "recorded reset seeds" if seeds is not None else "fresh resets"
+        if seeds is not None:
+            result["code_transfer"] = _code_transfer(run, held, zr[::RECONSTRUCTIONS], part_rng(seed, "transfer"))
         wtraj = np.repeat(np.arange(n_gt), 8)
         codes = posterior_codes(nets, arrays, wtraj, part_rng(seed, "codes"))
         result["aggregate_posterior"] = aggregate_posterior(codes[0], codes[1], np.random.default_rng([seed, 2025]))
@@ -260,6 +266,26 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
         result.update(_interpolation(run, codes[0], held.modes[wtraj], list(names), low, high, figures_dir,
                                      np.random.default_rng([seed, 2027])))
     return result
+
+
+def _code_transfer(run, held, z: np.ndarray, rng: np.random.Generator) -> dict:
+    """Held-out codes (one per held-out trajectory, ``z[i]`` from trajectory i) rolled out from
+    fresh resets instead of the resets their trajectories were recorded with: does a code carry
+    its mode into a situation its demonstration never met (other traffic, another start)? A
+    code that also encodes its episode's situation keeps its mode from the recorded reset and
+    loses it from a fresh one. Reports the share of rollouts whose mode is their trajectory's,
+    and, where the task judges precision, the share judged precise (and the extra judgements)."""
+    info = run.task.gym
+    r = rollout_gym(run.nets, run.task.spec, z, rng=rng, deterministic=run.cfg.eval_deterministic,
+                    positions=info.positions)
+    labels, judged = judge_rollouts(info, r, held, run.task.spec.max_steps)
+    out: dict = {"rollouts": int(len(z)), "starts": "fresh resets"}
+    if labels is not None and held.modes is not None:
+        out["mode_agreement"] = float(np.mean(labels == held.modes[:len(z)]))
+    if judged is not None:
+        out["precision"] = float(np.mean(judged.precise))
+        out.update({k: v for k, v in judged.extra.items() if isinstance(v, (int, float))})
+    return out
 
 
 def _expert_reference(run, held, samples: int, seed: int) -> dict:
