@@ -38,6 +38,22 @@ UNTIL_METRICS = {"precision": (">=", 0.0, 1.0), "min_mode_share": (">=", 0.0, 1.
 (an MSE bar must be above 0)."""
 
 
+def parse_columns(text: str, key: str = "encoder_hide") -> tuple[int, ...]:
+    """``"0, 1"`` -> ``(0, 1)`` (sorted); ``""`` -> ``()``; ConfigError naming a part that is not a
+    column index or is given twice."""
+    if not text.strip():
+        return ()
+    cols = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part.isdigit():
+            raise ConfigError(f"{key}: {part!r} is not an observation column index (comma-separated "
+                              "integers from 0, e.g. '0,1')")
+        cols.append(int(part))
+    if len(set(cols)) != len(cols):
+        raise ConfigError(f"{key}: {text!r} names a column twice")
+    return tuple(sorted(cols))
+
+
 def parse_until(text: str) -> tuple[tuple[str, str, float], ...]:
     """``"precision=0.9,s_mse=1e-4"`` -> ``(("precision", ">=", 0.9), ("s_mse", "<=", 1e-4))``;
     ConfigError naming the part that is wrong."""
@@ -225,6 +241,11 @@ class TrainConfig:
                                 "reads as its mean), so that a code says how a demonstration behaves and not which "
                                 "episode it came from. A code that knows its episode's goal steers the policy wrong "
                                 "from any other reset (maze3).", choices=("keep", "hide"), area="algorithm")
+    encoder_hide: str = _f("", "Observation columns the encoder never sees, comma-separated indices (e.g. '0,1'), "
+                           "besides the episode constants that encoder_constants hides: each reads as its mean. "
+                           "For a feature that says where the episode is rather than how it is driven, such as "
+                           "highway-styles' absolute ego position: a code that knows its demonstration's lane "
+                           "steers toward that lane from any other start.", area="algorithm")
     mmd_coef: float = _f(10.0, "Weight of MMD^2 between the encoder means of expert windows (all together: the "
                          "aggregate posterior) and N(0, I), so that prior samples land where the policy learned "
                          "(0 = off, the paper's model; see the README's quality results).", lo=0, area="algorithm")
@@ -383,6 +404,7 @@ class TrainConfig:
         if self.prior_episodes + self.between_episodes > 1:
             raise ConfigError(f"prior_episodes={self.prior_episodes} + between_episodes={self.between_episodes} "
                               "is more than every episode")
+        parse_columns(self.encoder_hide)
         if self.until:
             parse_until(self.until)
             if not self.eval_every:

@@ -107,3 +107,20 @@ def test_maze3_hides_the_goal_drawn_at_reset_and_nothing_else():
     assert build_nets(cfg, task.spec, expert).encoder.obs_mask.tolist() == [1, 1, 0, 0, 1, 1, 1, 1]
     kept = build_nets(cfg.replace(encoder_constants="keep"), task.spec, expert).encoder
     assert not kept.hides and kept.obs_mask.tolist() == [1.0] * 8
+
+
+def test_encoder_hide_names_columns_beside_the_constants():
+    from learner.algo.state import encoder_hidden_columns
+    s = np.array([[0.0, 5.0, 1.0], [1.0, 5.0, 2.0], [2.0, -3.0, 4.0], [3.0, -3.0, 8.0]])
+    expert = _arrays(s, [2, 2])                          # column 1 is each demonstration's constant
+    cfg = TrainConfig.from_mapping({"env": "maze3"})     # encoder_constants = 'hide'
+    assert encoder_hidden_columns(cfg, expert) == (1,)
+    assert encoder_hidden_columns(cfg.replace(encoder_hide="2, 0"), expert) == (0, 1, 2)
+    assert encoder_hidden_columns(cfg.replace(encoder_hide="1"), expert) == (1,)
+    assert encoder_hidden_columns(cfg.replace(encoder_constants="keep", encoder_hide="2"), expert) == (2,)
+    with pytest.raises(ConfigError, match="column 3 does not exist: the observation has 3 columns"):
+        encoder_hidden_columns(cfg.replace(encoder_hide="0,3"), expert)
+    for bad, why in (("x", "is not an observation column index"), ("1,1", "names a column twice"),
+                     ("-1", "is not an observation column index"), ("0,,1", "is not an observation column")):
+        with pytest.raises(ConfigError, match=why):
+            TrainConfig.from_mapping({"env": "maze3", "encoder_hide": bad})

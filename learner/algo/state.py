@@ -8,7 +8,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from common.config import TrainConfig
+from common.config import ConfigError, TrainConfig, parse_columns
 from common.envs import KinematicSpec
 from common.expert_arrays import ExpertArrays, episode_constant_columns
 from common.models import model_spec
@@ -31,8 +31,14 @@ def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> N
 
 def encoder_hidden_columns(cfg: TrainConfig, expert: ExpertArrays) -> tuple[int, ...]:
     """The observation columns the encoder does not see: the episode constants under
-    ``encoder_constants = "hide"``, none under ``"keep"``."""
-    return episode_constant_columns(expert) if cfg.encoder_constants == "hide" else ()
+    ``encoder_constants = "hide"`` (none under ``"keep"``) and those ``encoder_hide`` names."""
+    named = parse_columns(cfg.encoder_hide)
+    obs_dim = expert.states.shape[1]
+    if named and named[-1] >= obs_dim:
+        raise ConfigError(f"encoder_hide: column {named[-1]} does not exist: the observation has {obs_dim} "
+                          f"columns (0-{obs_dim - 1})")
+    constants = episode_constant_columns(expert) if cfg.encoder_constants == "hide" else ()
+    return tuple(sorted(set(constants) | set(named)))
 
 
 def _params(nets: Nets, names: Sequence[str]) -> list[torch.nn.Parameter]:

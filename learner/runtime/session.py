@@ -14,7 +14,7 @@ from typing import Callable
 import torch
 
 from common.atomic import atomic_write_text
-from common.config import TrainConfig, parse_until
+from common.config import TrainConfig, parse_columns, parse_until
 from common.expert_arrays import ExpertArrays, build_expert_arrays
 from learner.algo.averaging import averaged_state
 from learner.algo.fused import should_compile
@@ -72,11 +72,14 @@ def progress_line(it: int, total: int, m: dict, sps: float) -> str:
     return " | ".join(parts)
 
 
-def _log_hidden_columns(encoder, log) -> None:
+def _log_hidden_columns(encoder, cfg, log) -> None:
     if encoder.hides:
         cols = [int(c) for c in torch.nonzero(encoder.obs_mask == 0).flatten()]
-        log(f"encoder: hides observation column(s) {', '.join(map(str, cols))} (constant within every "
-            "demonstration: episode context; encoder_constants = 'hide')")
+        named = parse_columns(cfg.encoder_hide)
+        why = [w for w, on in (("constant within every demonstration: episode context; encoder_constants = 'hide'",
+                                any(c not in named for c in cols)),
+                               (f"encoder_hide = {cfg.encoder_hide!r}", bool(named))) if on]
+        log(f"encoder: hides observation column(s) {', '.join(map(str, cols))} ({'; '.join(why)})")
 
 
 @dataclass
@@ -143,7 +146,7 @@ class TrainingSession:
         log(f"run directory: {run_dir.resolve()}  (metrics: metrics.jsonl, checkpoints: checkpoints/)")
         log(f"task {cfg.env}: {task.train.num_trajectories} expert trajectories, {expert.num_windows} windows; "
             f"{cfg.actors} actors x {cfg.envs_per_actor} envs x {cfg.horizon} steps; runtime {runtime}")
-        _log_hidden_columns(s.state.nets.encoder, log)
+        _log_hidden_columns(s.state.nets.encoder, s.cfg, log)
         return s
 
     @property
