@@ -96,7 +96,8 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                       "experts",
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 300), ("eval_trajectories", 90),
                         ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide"),
-                        ("actor_gate", True), ("disc_grad_penalty", 1.0)),
+                        ("actor_gate", True), ("disc_grad_penalty", 1.0),
+                        ("encoder_hide", "0,1,5,9,13,17")),
               why="The corrective term moves position histories; a Gymnasium observation is not one. 300 "
                   "episodes a style record in ~35 s; against 100 (3 seeds each, 700 iterations) they halved R-MSE "
                   "(7.4e-3 to 4.0e-3) and raised a held-out code keeping its style from 0.82 to 0.87 on every "
@@ -108,7 +109,15 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "0.12 +- 0.02 to 0.04 +- 0.02, the smallest style's share rose from 0.14 to 0.19, precision "
                   "from 0.45 to 0.51 (0.41 to 0.53 on 300 prior samples), at a cost in R-MSE (6.0e-3 to "
                   "7.4e-3) and in a held-out code keeping its style (0.84 to 0.82); 3 was worse than 1 "
-                  "(docs/highway_2026-12-17.md). " + _GATE_WHY),
+                  "(docs/highway_2026-12-17.md). The encoder hides where the car is on the road: the ego's "
+                  "x and y and the other cars' relative y (columns 0, 1, 5, 9, 13, 17). A code that saw them "
+                  "held its demonstration's lane (a linear fit on style, speed, start lane and lateral position "
+                  "explained 0.81 of the code means' variance, the style alone 0.42) and steered toward that "
+                  "lane from any other start: held-out codes were precise 0.79 from their own resets and "
+                  "0.53-0.58 from fresh ones. Hiding them (3 seeds, 700 iterations) raised precision from "
+                  "0.54 +- 0.08 to 0.68 +- 0.04 (every seed), the smallest style's share from 0.18 to 0.26, at a cost in R-MSE (4.0e-3 to 9.0e-3) and "
+                  "in a held-out code keeping its style (0.87 to 0.81); hiding the ego's x, y alone left the lane "
+                  "readable from the other cars (one seed: precision 0.46). " + _GATE_WHY),
     TaskEntry(name="gym", module="gym", match="prefix",
               summary="any Gymnasium environment with a Box action, demonstrations from --demos (gym alone: the "
                       "environment the dataset records)",

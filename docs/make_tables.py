@@ -57,10 +57,10 @@ TABLES = (
             "landed_defaults_part_streams"),
     ), ("s_mse", "r_mse", "precision", "success", "min_share")),
     Table("highway", "highway-styles", (
-        Row("defaults (300 demonstrations a style, `disc_grad_penalty = 1`), 700 iterations",
-            "results_highway_demos_2026-12-21.json", "demos_per_mode 300, 700 iterations (3 seeds)"),
-        Row("before: 100 demonstrations a style, 700 iterations", "results_highway_2026-12-21.json",
-            "disc_grad_penalty 1, 700 iterations (3 seeds)"),
+        Row("defaults (the encoder hides lateral positions, `encoder_hide`), 700 iterations",
+            "results_highway_hide_2026-12-21.json", "encoder_hide 0,1,5,9,13,17, 700 iterations (3 seeds)"),
+        Row("before: the encoder saw them, 700 iterations", "results_highway_demos_2026-12-21.json",
+            "demos_per_mode 300, 700 iterations (3 seeds)"),
     ), ("precision", "min_share", "crash", "s_mse", "r_mse")),
     Table("motion", "motion", (
         Row("defaults (one seed so far)", "results_motion_2026-12-20.json", "defaults (2026-12-20)"),

@@ -164,6 +164,21 @@ def test_episode_statistics_against_hand_values():
     assert math.isnan(none_ahead[2])
 
 
+def test_the_encoder_hides_where_the_car_is_across_and_along_the_road():
+    from common.config import TrainConfig, parse_columns
+    from common.expert_arrays import build_expert_arrays
+    from learner.algo.state import build_nets
+    from learner.data.task import load_task
+    per, y = len(highway.FEATURES), highway.FEATURES.index("y")
+    where = {highway.FEATURES.index("x")} | {car * per + y for car in range(highway.OBSERVED)}
+    cfg = TrainConfig.from_mapping({"env": "highway-styles", "demos_per_mode": 1, "eval_trajectories": 3})
+    assert set(parse_columns(cfg.encoder_hide)) == where          # ego x, y; every other car's relative y
+    t = load_task(cfg, None, log=lambda m: None)
+    expert = build_expert_arrays(t.train, window=cfg.window, history=t.spec.history)
+    mask = build_nets(cfg, t.spec, expert).encoder.obs_mask
+    assert {int(c) for c in np.flatnonzero(mask.numpy() == 0)} == where and mask.numel() == highway.OBSERVED * per
+
+
 def test_positions_are_dead_reckoned_from_the_observed_speed():
     ego = [(0, 0, 20, 0), (4, 1, 25, 0), (9, 4, 10, 0)]
     p = highway.positions(_obs(ego))
