@@ -115,7 +115,8 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "explained 0.81 of the code means' variance, the style alone 0.42) and steered toward that "
                   "lane from any other start: held-out codes were precise 0.79 from their own resets and "
                   "0.53-0.58 from fresh ones. Hiding them (3 seeds, 700 iterations) raised precision from "
-                  "0.54 +- 0.08 to 0.68 +- 0.04 (every seed), the smallest style's share from 0.18 to 0.26, at a cost in R-MSE (4.0e-3 to 9.0e-3) and "
+                  "0.54 +- 0.08 to 0.68 +- 0.04 (every seed), the smallest style's share from 0.18 to 0.26, "
+                  "at a cost in R-MSE (4.0e-3 to 9.0e-3) and "
                   "in a held-out code keeping its style (0.87 to 0.81); hiding the ego's x, y alone left the lane "
                   "readable from the other cars (one seed: precision 0.46). " + _GATE_WHY),
     TaskEntry(name="gym", module="gym", match="prefix",
