@@ -460,7 +460,7 @@ class TrainConfig:
             key = key.strip()
             if not sep or not key:
                 raise ConfigError(f"--set {item!r}: expected key=value")
-            data[key] = _parse_scalar(raw.strip())
+            data[key] = _parse_set_value(cls, key, raw.strip())
         return cls.from_mapping(data, origin="config")
 
     def to_dict(self) -> dict[str, Any]:
@@ -543,6 +543,15 @@ def _flatten(data: Mapping[str, Any], origin: str, prefix: str = "", depth: int 
                 raise ConfigError(f"{origin}: key {name!r} given twice")
             flat[name] = value
     return flat
+
+
+def _parse_set_value(cls, key: str, raw: str) -> Any:
+    """A ``--set`` value: the text itself for a string key (``encoder_hide=1`` is the column list
+    ``"1"``, not the number 1), else read as TOML would read a bare scalar."""
+    f = next((f for f in dataclasses.fields(cls) if f.name == key), None)
+    if f is not None and (f.type if isinstance(f.type, str) else f.type.__name__) == "str":
+        return raw[1:-1] if len(raw) >= 2 and raw[0] == raw[-1] and raw[0] in "'\"" else raw
+    return _parse_scalar(raw)
 
 
 def _parse_scalar(raw: str) -> Any:

@@ -152,6 +152,12 @@ def test_set_string_values_quoted_and_bare():
     assert TrainConfig.load(overrides=["runtime=inline"]).runtime == "inline"
 
 
+def test_set_keeps_a_string_key_as_text_even_when_it_reads_as_a_number():
+    assert TrainConfig.load(overrides=["env=maze3", "encoder_hide=1"]).encoder_hide == "1"
+    assert TrainConfig.load(overrides=["env=maze3", "encoder_hide='0, 2'"]).encoder_hide == "0, 2"
+    assert TrainConfig.load(overrides=["iterations=12"]).iterations == 12      # other types still parse
+
+
 @pytest.mark.parametrize("raw,expected", [("false", False), ("true", True), ("False", False),
                                           ("TRUE", True)])
 def test_set_bool_parsing(raw, expected):
@@ -207,7 +213,7 @@ def test_unknown_key_in_file_table_is_named(tmp_path):
     ("sia_margin=0", "sia_margin"),
     ("minibatch=2000", "minibatch"),     # default batch is 8 * 1 * 128 = 1024
     ("env=''", "env"),
-    ("env=5", "env"),                    # a number is not a string
+    ("env=5", "env"),                    # read as text: not a task
 ])
 def test_bad_set_values_raise_naming_the_key(item, key):
     with pytest.raises(ConfigError) as e:
