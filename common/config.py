@@ -550,8 +550,13 @@ def _parse_set_value(cls, key: str, raw: str) -> Any:
     ``"1"``, not the number 1), else read as TOML would read a bare scalar."""
     f = next((f for f in dataclasses.fields(cls) if f.name == key), None)
     if f is not None and (f.type if isinstance(f.type, str) else f.type.__name__) == "str":
-        return raw[1:-1] if len(raw) >= 2 and raw[0] == raw[-1] and raw[0] in "'\"" else raw
+        return _unquote(raw)
     return _parse_scalar(raw)
+
+
+def _unquote(raw: str) -> str:
+    """``'text'`` or ``"text"`` -> ``text``; anything else as it is."""
+    return raw[1:-1] if len(raw) >= 2 and raw[0] == raw[-1] and raw[0] in "'\"" else raw
 
 
 def _parse_scalar(raw: str) -> Any:
@@ -566,9 +571,7 @@ def _parse_scalar(raw: str) -> Any:
         return float(raw)
     except ValueError:
         pass
-    if len(raw) >= 2 and raw[0] == raw[-1] and raw[0] in "'\"":
-        return raw[1:-1]
-    return raw
+    return _unquote(raw)
 
 
 def _coerce(f: dataclasses.Field, v: Any, origin: str) -> Any:
