@@ -24,7 +24,7 @@ from typing import Any, Mapping
 
 from common.models import DEFAULT_MODEL, MODEL_NAMES, describe_models, model_spec
 from common.tasks import REGISTRY as TASKS
-from common.tasks import DEFAULT_TASK, DEMOS_TASK, describe_tasks, task_defaults, task_entry
+from common.tasks import DEFAULT_TASK, DEMOS_TASK, describe_tasks, task_defaults, task_entry, task_options
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -120,6 +120,10 @@ class TrainConfig:
                          "the known packages (gymnasium_robotics, highway_env) by the id's prefix.", area="data")
     env_kwargs: str = _f("", "Keyword arguments of a Gymnasium environment, as a JSON object (e.g. "
                          "'{\"continuing_task\": false}'); '' = none, or the ones the Minari dataset records.", area="data")
+    leader_features: bool = _f(False, "highway-styles: append three columns to every observation, the gap to the car "
+                               "ahead in the ego's lane, the closing speed and the time headway "
+                               "(common/highway_obs.py), for the policy, the discriminator and the encoder alike; "
+                               "other tasks reject it.", area="data")
     # --- pose data of the motion task ---------------------------------------------------------
     motion_source: str = _f("procedural", "Pose data of the motion task: 'procedural' (built-in walk/run "
                             "generator), an AMASS .npz or BVH file, or a directory of them.", area="pose")
@@ -405,6 +409,11 @@ class TrainConfig:
             raise ConfigError(f"prior_episodes={self.prior_episodes} + between_episodes={self.between_episodes} "
                               "is more than every episode")
         parse_columns(self.encoder_hide)
+        for key, owner in task_options(self.env).items():
+            value, default = getattr(self, key), TrainConfig.__dataclass_fields__[key].default
+            if value != default:
+                raise ConfigError(f"{key}={value!r} is an option of the task {owner!r} only; env={self.env!r} "
+                                  f"takes {key}={default!r}")
         if self.until:
             parse_until(self.until)
             if not self.eval_every:

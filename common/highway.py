@@ -26,7 +26,10 @@ from highway_env.envs.highway_env import HighwayEnv
 from highway_env.road.lane import AbstractLane
 from highway_env.vehicle.kinematics import Vehicle
 
+from common.highway_obs import CLOSING_SCALE, KINEMATICS_DIM, LEADER_NAMES, V_RANGE, with_leader_features
+
 ENV_ID = "mmgail/highway-fast-v0"
+LEADER_ENV_ID = "mmgail/highway-leader-v0"
 
 
 class FastKinematics(KinematicObservation):
@@ -83,5 +86,32 @@ class HighwayFastEnv(HighwayEnv):
             self.observation_type.__class__ = FastKinematics
 
 
+class LeaderFeatures(gymnasium.ObservationWrapper):
+    """The flat Kinematics observation (20 values) with the three features of the car ahead in the
+    ego's lane appended (:func:`common.highway_obs.with_leader_features`): a Box of 23 float32."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        space = env.observation_space
+        if int(np.prod(space.shape)) != KINEMATICS_DIM:
+            raise ValueError(f"{LEADER_ENV_ID} needs a Kinematics observation of {KINEMATICS_DIM} values "
+                             f"(5 vehicles x (x, y, vx, vy)), got shape {space.shape}")
+        low = np.concatenate([np.full(KINEMATICS_DIM, -1.0), np.array([0.0, -V_RANGE / CLOSING_SCALE, 0.0])])
+        high = np.concatenate([np.full(KINEMATICS_DIM, 1.0), np.array([1.0, V_RANGE / CLOSING_SCALE, 1.0])])
+        self.observation_space = gymnasium.spaces.Box(low.astype(np.float32), high.astype(np.float32),
+                                                      dtype=np.float32)
+        self.feature_names = LEADER_NAMES
+
+    def observation(self, observation):
+        return with_leader_features(np.asarray(observation, dtype=np.float32).reshape(-1))
+
+
+def make_leader_env(**kwargs):
+    """:class:`HighwayFastEnv` (keyword arguments as ``highway-v0``'s) in :class:`LeaderFeatures`."""
+    return LeaderFeatures(HighwayFastEnv(**kwargs))
+
+
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point=f"{__name__}:HighwayFastEnv")
+if LEADER_ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=LEADER_ENV_ID, entry_point=f"{__name__}:make_leader_env")

@@ -35,6 +35,9 @@ class TaskEntry:
     """Config values of this task for keys the user leaves out (see ``common.config``)."""
     why: str = ""
     """Why the defaults differ from the field defaults (shown nowhere; read by maintainers)."""
+    options: tuple[str, ...] = ()
+    """Config keys that only this task reads: another task rejects a value other than the field's
+    default (``common.config``)."""
 
     def __post_init__(self) -> None:
         if self.match not in MATCHES:
@@ -98,6 +101,7 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                         ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide"),
                         ("actor_gate", True), ("disc_grad_penalty", 1.0),
                         ("encoder_hide", "0,1,5,9,13,17")),
+              options=("leader_features",),
               why="The corrective term moves position histories; a Gymnasium observation is not one. 300 "
                   "episodes a style record in ~35 s; against 100 (3 seeds each, 700 iterations) they halved R-MSE "
                   "(7.4e-3 to 4.0e-3) and raised a held-out code keeping its style from 0.82 to 0.87 on every "
@@ -152,6 +156,15 @@ def task_defaults(env: str) -> dict[str, Any]:
         return dict(task_entry(env).defaults)
     except ValueError:
         return {}
+
+
+def task_options(env: str) -> dict[str, str]:
+    """Config keys that some task reads and ``env``'s task does not, each to the task that reads it."""
+    try:
+        mine = set(task_entry(env).options)
+    except ValueError:
+        mine = set()
+    return {k: e.name for e in REGISTRY.values() for k in e.options if k not in mine}
 
 
 def describe_choices() -> str:

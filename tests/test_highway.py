@@ -287,3 +287,118 @@ def test_reproduce_runs_the_comparison_models_on_highway_styles(tmp_path):
     row = [ln for ln in (tmp_path / "rep" / "tables.md").read_text().splitlines() if ln.startswith("| the task's expert")]
     assert row == [f"| the task's expert ({ref['episodes']} fresh episodes) | {ref['precision']:.2f} | "
                    f"{1 - ref['crash_rate']:.2f} | {min(ref['mode_coverage'].values()):.2f} | {ref['crash_rate']:.2f} |"]
+
+
+# ---------------------------------------------------------------------------------------------
+# leader_features: the car ahead in the ego's lane, appended to the observation
+# ---------------------------------------------------------------------------------------------
+
+
+def _leader_by_hand(flat):
+    """The leader features of one flat observation (20,), by a plain loop over the four rows."""
+    ego_vx = flat[2] * highway.V_RANGE
+    best = None
+    for car in range(1, highway.OBSERVED):
+        row = flat[4 * car: 4 * car + 4]
+        dx, dy, dvx = row[0] * highway.X_RANGE, row[1] * highway.Y_RANGE, row[2] * highway.V_RANGE
+        if any(v != 0 for v in row) and dx > 0 and abs(dy) < 2.0 and (best is None or dx < best[0]):
+            best = (dx, dvx)
+    if best is None:
+        return [1.0, 0.0, 1.0]
+    headway = min(best[0] / ego_vx / 10.0, 1.0) if ego_vx > 1.0 else 1.0
+    return [best[0] / 200.0, -best[1] / 10.0, headway]
+
+
+def test_leader_features_against_hand_values():
+    from common.highway_obs import leader_features
+    o = _obs([(0, 0, 20, 0), (0, 4, 20, 0), (0, 0, 0.5, 0), (0, 8, 5, 0)],
+             [[(30, 5.0, 0, 0), (60, 1.0, -5, 0)],     # the first is a lane away: 60 m, closing 5 m/s, 3 s
+              [(-10, 0, 0, 0), (120, -1.5, 3, 0)],     # behind, then 120 m ahead opening at 3 m/s: 6 s
+              [(10, 0, 0, 0)],                         # 0.5 m/s: no headway, the gap still shows
+              [(150, 0, 0, 0)]])                       # 150 m at 5 m/s: 30 s, clipped to 10 s
+    f = leader_features(o)
+    assert f.dtype == np.float32 and f.shape == (4, 3)
+    np.testing.assert_allclose(f, [[0.3, 0.5, 0.3], [0.6, -0.3, 0.6], [0.05, 0.0, 1.0], [0.75, 0.0, 1.0]],
+                               atol=1e-6)
+    np.testing.assert_array_equal(leader_features(_obs([(0, 0, 20, 0)])), [[1.0, 0.0, 1.0]])   # none ahead
+
+
+def test_leader_features_equal_a_plain_loop_on_random_traffic():
+    from common.highway_obs import with_leader_features
+    rng = np.random.default_rng(3)
+    o = rng.uniform(-0.6, 0.6, (400, 20))
+    o[:, 4::4] = rng.uniform(-0.1, 0.6, (400, 4))                 # relative x, mostly ahead
+    o[:, 5::4] = rng.uniform(-0.5, 0.5, (400, 4))                 # relative y within two lanes
+    gone = rng.random((400, 4)) < 0.2
+    for car in range(4):
+        o[gone[:, car], 4 * (car + 1): 4 * (car + 2)] = 0.0        # missing cars: zero rows
+    out = with_leader_features(o.astype(np.float32))
+    assert out.shape == (400, 23) and np.array_equal(out[:, :20], o.astype(np.float32))
+    want = np.array([_leader_by_hand(r.astype(np.float32).astype(np.float64)) for r in o])
+    np.testing.assert_allclose(out[:, 20:], want, atol=1e-6)
+    assert 0.2 < np.mean(want[:, 0] < 1.0) < 1.0                  # both cases occur
+    with pytest.raises(ValueError, match="20 columns"):
+        with_leader_features(o[:, :16])
+
+
+def test_the_leader_environment_is_the_fast_one_with_the_features_appended():
+    from common.highway_obs import with_leader_features
+    fast = highway.make_env()
+    lead = gymnasium.make(highway.LEADER_ENV_ID, max_episode_steps=highway.MAX_STEPS, **highway.env_kwargs())
+    assert lead.observation_space.shape == (23,)
+    rng = np.random.default_rng(1)
+    try:
+        for ep in range(2):
+            expert = highway.StyleExpert(highway.STYLES[ep])
+            of, _ = fast.reset(seed=40 + ep)
+            ol, _ = lead.reset(seed=40 + ep)
+            expert.reset(fast)
+            steps = 0
+            while True:
+                assert ol.dtype == np.float32 and np.array_equal(ol, with_leader_features(of.reshape(-1)))
+                assert lead.observation_space.contains(ol)
+                a = (expert(fast) if steps < 25 else rng.uniform(-1, 1, 2)).astype(np.float32)
+                rf, rl = fast.step(a), lead.step(a)
+                of, ol = rf[0], rl[0]
+                assert rf[1:4] == rl[1:4]
+                steps += 1
+                if rf[2] or rf[3]:
+                    break
+            assert np.array_equal(ol, with_leader_features(of.reshape(-1)))
+    finally:
+        fast.close()
+        lead.close()
+
+
+def test_leader_features_is_a_highway_styles_option_only():
+    from common.config import ConfigError, TrainConfig
+    assert TrainConfig.from_mapping({"env": "highway-styles", "leader_features": True}).leader_features
+    for env in ("circle", "gym:Pendulum-v1", "maze3"):
+        with pytest.raises(ConfigError, match="leader_features=True is an option of the task 'highway-styles' only"):
+            TrainConfig.from_mapping({"env": env, "leader_features": True})
+    assert not TrainConfig.from_mapping({"env": "circle", "leader_features": False}).leader_features
+
+
+def test_a_dataset_trains_with_the_leader_features_and_is_judged_on_its_first_20_columns(tmp_path, capsys):
+    assert main(["demos", "--env", "highway-styles", "--per-mode", "3", "--out", "mmgail/hw-lead-v0"]) == 0
+    capsys.readouterr()
+    run = tmp_path / "run"
+    assert main(["train", "--env", "highway-styles", "--demos", "mmgail/hw-lead-v0", "--iterations", "1",
+                 "--out", str(run), "--set", "heldout_fraction=0.34", "--set", "leader_features=true", *TINY]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--samples", "3", "--no-figures"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["environment"] == highway.LEADER_ENV_ID and len(res["sample_statistics"]) == 3
+    assert main(["generate", str(run), "--samples", "2"]) == 0
+    g = np.load(json.loads(capsys.readouterr().out)["npz"])
+    n = int(g["lengths"][0])
+    o = g["observations"][0, : n + 1]
+    from common.highway_obs import with_leader_features
+    assert o.shape[1] == 23 and np.array_equal(o, with_leader_features(o[:, :20]))
+    np.testing.assert_array_equal(highway.episode_stats(o), highway.episode_stats(o[:, :20]))
+    from common.demos import DemoFileError
+    from learner.data.tasks.gym import read_demos
+    rec = read_demos("mmgail/hw-lead-v0", min_length=1)
+    assert task.observed(rec, False) is rec
+    with pytest.raises(DemoFileError, match=r"have 20 observation values a step .* got \[23\]"):
+        task.observed(task.observed(rec, True), True)

@@ -32,24 +32,22 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.demos import DemoFileError, frozen_copy
+from common.highway_obs import (FEATURES, KINEMATICS_DIM, LANE_WIDTH, OBSERVED, V_RANGE, X_RANGE, Y_RANGE,  # noqa: F401
+                                leader, with_leader_features)
 
 ENV_MODULE = "common.highway"
 ENV_ID = "mmgail/highway-fast-v0"
-"""The id that :mod:`common.highway` registers."""
+LEADER_ENV_ID = "mmgail/highway-leader-v0"
+"""The ids that :mod:`common.highway` registers: the observation alone, and with the features of
+the car ahead appended (:mod:`common.highway_obs`)."""
 EXTRA = "highway"
 POLICY_HZ = 5
 DURATION_S = 8
 MAX_STEPS = POLICY_HZ * DURATION_S
 LANES = 3
 VEHICLES = 10
-OBSERVED = 5
-FEATURES = ("x", "y", "vx", "vy")
-X_RANGE, Y_RANGE, V_RANGE = 200.0, 4.0 * LANES, 80.0
-"""Half-widths of the observation's normalisation (highway-env's: 5 and 2 maximum speeds of 40 m/s,
-and the lanes' total width of 4 m each)."""
 ACC_RANGE, STEER_RANGE = 5.0, math.pi / 4
 """What ContinuousAction maps [-1, 1] to: m/s^2 and rad."""
-LANE_WIDTH = 4.0
 STAT_NAMES = ("speed", "lane_changes", "headway")
 STAT_UNITS = ("m/s", "per episode", "s")
 
@@ -259,21 +257,18 @@ def positions(flat_obs: np.ndarray) -> np.ndarray:
 
 
 def episode_stats(flat_obs: np.ndarray) -> np.ndarray:
-    """(speed m/s, lane changes, headway s) of one episode's flat observations (T + 1, 20).
+    """(speed m/s, lane changes, headway s) of one episode's flat observations (T + 1, >= 20; the
+    first 20 columns are read).
 
     - speed: the mean of the ego's vx over the episode's observations;
     - lane changes: how often the ego's lane (:func:`ego_lane`) differs from the step before;
     - headway: the mean, over the steps where an observed vehicle is ahead in the ego's lane
       (|dy| < 2 m, dx > 0), of the distance to the nearest such vehicle over the ego's speed;
-      NaN if no step has one.
+      NaN if no step has one (the car ahead: :func:`common.highway_obs.leader`).
     """
-    o = np.asarray(flat_obs, dtype=np.float64).reshape(len(flat_obs), OBSERVED, len(FEATURES))
-    ego_vx = o[:, 0, 2] * V_RANGE
-    lanes = ego_lane(o[:, 0, :])
-    dx, dy = o[:, 1:, 0] * X_RANGE, o[:, 1:, 1] * Y_RANGE
-    present = np.any(o[:, 1:, :] != 0.0, axis=2)
-    ahead = present & (dx > 0) & (np.abs(dy) < LANE_WIDTH / 2)
-    gap = np.where(ahead, dx, np.inf).min(axis=1)
+    o = np.asarray(flat_obs, dtype=np.float64).reshape(len(flat_obs), -1)
+    gap, _, ego_vx = leader(o)
+    lanes = ego_lane(o)
     ok = np.isfinite(gap) & (ego_vx > 1.0)
     headway = float(np.mean(gap[ok] / ego_vx[ok])) if ok.any() else float("nan")
     return np.array([float(ego_vx.mean()), float(np.count_nonzero(np.diff(lanes))), headway])

@@ -55,9 +55,24 @@ SD_MIN = (0.1, 0.1, 0.05)
 demonstration."""
 
 
-def spec(max_steps: int = highway.MAX_STEPS):
-    return gym_task.probe(NAME, highway.ENV_ID, highway.env_kwargs(), max_steps, module=highway.ENV_MODULE,
+def spec(max_steps: int = highway.MAX_STEPS, leader_features: bool = False):
+    """The environment's spec: the stock observation (20 values), or with the features of the car
+    ahead appended (23; ``leader_features``)."""
+    env_id = highway.LEADER_ENV_ID if leader_features else highway.ENV_ID
+    return gym_task.probe(NAME, env_id, highway.env_kwargs(), max_steps, module=highway.ENV_MODULE,
                           extra=highway.EXTRA)
+
+
+def observed(rec: gym_task.Recorded, leader_features: bool) -> gym_task.Recorded:
+    """Demonstrations as the environment of :func:`spec` observes them: recorded and written in the
+    stock layout, with the leader features appended where the task's environment appends them."""
+    if not leader_features:
+        return rec
+    width = {o.shape[1] for o in rec.observations}
+    if width != {highway.KINEMATICS_DIM}:
+        raise DemoFileError(f"{rec.source}: {NAME} demonstrations have {highway.KINEMATICS_DIM} observation values "
+                            f"a step (5 vehicles x (x, y, vx, vy)), got {sorted(width)}")
+    return dataclasses.replace(rec, observations=tuple(highway.with_leader_features(o) for o in rec.observations))
 
 
 def record_episodes(per_mode: int, seed: int, max_steps: int = highway.MAX_STEPS, expert: str = EXPERTS[0]):
@@ -198,7 +213,7 @@ def figures(out, episodes, labels, names, title, stem: str = "fig_highway") -> l
         pos = highway.positions(o)
         m = int(labels[i])
         ax.plot(pos[:, 0], pos[:, 1], color=col(m), lw=1.6)
-        cars = o.reshape(len(o), highway.OBSERVED, len(highway.FEATURES))
+        cars = o[:, :highway.KINEMATICS_DIM].reshape(len(o), highway.OBSERVED, len(highway.FEATURES))
         for t in range(0, len(o), 5):
             for v in cars[t, 1:]:
                 if np.any(v != 0):
@@ -222,18 +237,20 @@ def run_name(cfg: TrainConfig) -> str:
 
 
 def load(cfg: TrainConfig, run_dir=None, *, log=print, must_have_manifold: bool = False) -> Task:
-    s = spec(cfg.max_steps or highway.MAX_STEPS)
+    lead = cfg.leader_features
+    s = spec(cfg.max_steps or highway.MAX_STEPS, lead)
     if cfg.demos:
         rec = gym_task.read_demos(cfg.demos, min_length=cfg.window)
         if rec.modes is None:
             raise DemoFileError(f"{rec.source}: {NAME} needs each episode's style in the dataset's metadata "
                                 "(mmgail demos --env highway-styles writes it); train on it with --env gym instead")
-        return gym_task.build_gym_task(cfg, s, rec, None, info=INFO)
+        return gym_task.build_gym_task(cfg, s, observed(rec, lead), None, info=INFO)
     if cfg.heldout_seed == cfg.demo_seed:
         raise ConfigError("heldout_seed must differ from demo_seed (the held-out set would equal training data)")
     log(f"{NAME}: recording {cfg.demos_per_mode} expert episodes per style (demo_seed {cfg.demo_seed}) "
         "and the held-out set")
-    train = record(cfg.demos_per_mode, cfg.demo_seed, s.max_steps)
-    held = record(max(1, math.ceil(cfg.eval_trajectories / len(MODE_NAMES))), cfg.heldout_seed, s.max_steps)
-    info = dataclasses.replace(INFO, expert=lambda per_mode, seed: record(per_mode, seed, s.max_steps))
+    train = observed(record(cfg.demos_per_mode, cfg.demo_seed, s.max_steps), lead)
+    held = observed(record(max(1, math.ceil(cfg.eval_trajectories / len(MODE_NAMES))), cfg.heldout_seed,
+                           s.max_steps), lead)
+    info = dataclasses.replace(INFO, expert=lambda per_mode, seed: observed(record(per_mode, seed, s.max_steps), lead))
     return gym_task.build_gym_task(cfg, s, train, held, info=info)
