@@ -233,6 +233,10 @@ def test_highway_styles_trains_evaluates_and_generates(tmp_path, capsys):
     assert res["success"] == pytest.approx(1 - res["crash_rate"])
     assert res["heldout_label_agreement"] >= 2 / 3
     assert 0 <= res["reconstruction_precision"] <= 1
+    # success is the judge's (no crash, no leaving the road) for the data's codes as for the prior's;
+    # highway-env reports no info["success"], which read as 0 here before (this seed's tiny run keeps
+    # 0.42 of its reconstructions on the road to the end)
+    assert 0 < res["reconstruction_success"] <= 1 and 0 < res["success"] <= 1
     ct = res["code_transfer"]      # the held-out codes from fresh resets, judged as the samples are
     assert ct["rollouts"] == 9 and 0 <= ct["precision"] <= 1 and 0 <= ct["crash_rate"] <= 1
     assert len(res["sample_statistics"]) == 6 and "percentiles" in res["precision_rule"]

@@ -244,8 +244,9 @@ def evaluate_gym(run, *, trajectories: int | None = None, samples: int | None = 
             acc_r.update(np.full(len(block), i), np.stack([_aligned(p, len(gts[i])) for p in block]))
         result["r_mse"] = acc_r.mean()
         result["r_mse_x1e3"] = acc_r.mean() * 1e3
-        result["reconstruction_success"] = float(rec.success.mean())
         rec_labels, rec_judged = judge_rollouts(info, rec, held, spec.max_steps)
+        rec_success = rec.success if rec_judged is None or rec_judged.success is None else rec_judged.success
+        result["reconstruction_success"] = float(np.mean(rec_success))     # as the prior samples' success
         if rec_labels is not None and held.modes is not None:   # does a held-out window's code keep its mode?
             result["reconstruction_mode_agreement"] = float(np.mean(rec_labels == held.modes[traj]))
         if rec_judged is not None:      # precision at the data's own codes, against the prior's
