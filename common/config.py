@@ -427,11 +427,15 @@ class TrainConfig:
 
     # --- building ---------------------------------------------------------------------------
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], *, origin: str = "config") -> "TrainConfig":
+    def from_mapping(cls, data: Mapping[str, Any], *, origin: str = "config", saved: bool = False) -> "TrainConfig":
         """Build from a flat mapping (TOML tables are flattened: ``[ppo] clip = 0.1`` is ``clip``).
         A key the mapping leaves out takes its task's default (the task registry's ``defaults``,
         ``common/tasks.py``), if the task has one, else the field's. A mapping that names ``demos``
-        and no ``env`` trains on the environment the demonstrations record (``env = "gym"``)."""
+        and no ``env`` trains on the environment the demonstrations record (``env = "gym"``).
+
+        ``saved``: the mapping is a run's resolved config (its ``config.toml``, a checkpoint's), which
+        holds every key there was when the run started; a key it leaves out came later and takes the
+        field's default, which is how the run was made (a task default may since have changed)."""
         flat = _flatten(data, origin)
         known = {f.name: f for f in fields(cls)}
         unknown = sorted(set(flat) - set(known))
@@ -442,13 +446,15 @@ class TrainConfig:
         if values.get("demos") and "env" not in values:
             values["env"] = DEMOS_TASK      # the environment that the demonstrations record
         task = values.get("env", known["env"].default)
-        values = {**task_defaults(task), **values}
+        if not saved:
+            values = {**task_defaults(task), **values}
         return cls(**values)
 
     @classmethod
-    def load(cls, path: str | Path | None = None, overrides: list[str] | None = None,
+    def load(cls, path: str | Path | None = None, overrides: list[str] | None = None, *, saved: bool = False,
              **cli: Any) -> "TrainConfig":
-        """Defaults <- TOML file <- explicit CLI flags (``cli``, None = not given) <- ``--set`` items."""
+        """Defaults <- TOML file <- explicit CLI flags (``cli``, None = not given) <- ``--set`` items.
+        ``saved``: the file is a run's resolved ``config.toml`` (see :meth:`from_mapping`)."""
         data: dict[str, Any] = {}
         if path is not None:
             p = Path(path)
@@ -470,7 +476,7 @@ class TrainConfig:
             if not sep or not key:
                 raise ConfigError(f"--set {item!r}: expected key=value")
             data[key] = _parse_set_value(cls, key, raw.strip())
-        return cls.from_mapping(data, origin="config")
+        return cls.from_mapping(data, origin="config", saved=saved)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -402,6 +402,17 @@ def test_task_defaults_apply_to_keys_the_user_leaves_out(tmp_path):
         p = tmp_path / "config.toml"
         p.write_text(cfg.to_toml())
         assert TrainConfig.load(p) == cfg
+    # a saved config that lacks a key predates it: the key takes the field's default, the behaviour
+    # the run was made with, not the task default that came with or after it
+    old = {k: v for k, v in TrainConfig.load(env="traffic").to_dict().items() if k != "corrective_coef"}
+    assert TrainConfig.from_mapping(old).corrective_coef == 0.0
+    assert TrainConfig.from_mapping(old, saved=True).corrective_coef == 0.2
+    p = tmp_path / "config.toml"
+    p.write_text("\n".join(line for line in TrainConfig.load(env="traffic").to_toml().splitlines()
+                           if not line.startswith("corrective_coef")))
+    assert TrainConfig.load(p).corrective_coef == 0.0
+    assert TrainConfig.load(p, saved=True).corrective_coef == 0.2
+    assert TrainConfig.load(p, ["corrective_coef=0.1"], saved=True).corrective_coef == 0.1
     # every task default names a real key with a value its checks accept
     for entry in REGISTRY.values():
         TrainConfig.from_mapping({"env": entry.usage.replace("PATH", "x").replace("[:ID]", ""), **dict(entry.defaults)})

@@ -79,7 +79,7 @@ def load_run(run_dir: str | Path, *, cfg_overrides: dict | None = None, weights:
     run_dir = Path(run_dir)
     path, state = load_latest(run_dir)
     try:
-        cfg = TrainConfig.from_mapping(state["config"], origin=str(path))
+        cfg = TrainConfig.from_mapping(state["config"], origin=str(path), saved=True)
         nets_state, iteration = state["learner"]["nets"], int(state["iteration"])
         average = state["learner"].get("average") if weights == "average" else None
         if average is not None:
@@ -88,7 +88,7 @@ def load_run(run_dir: str | Path, *, cfg_overrides: dict | None = None, weights:
         raise CheckpointError(f"{path}: missing or malformed field ({type(exc).__name__}: {exc})") from None
     saved = run_dir / "config.toml"
     if saved.is_file():
-        run_cfg = TrainConfig.load(saved)
+        run_cfg = TrainConfig.load(saved, saved=True)
         differ = [k for k in ("env", "model", "latent_dim", "window", "hidden", "seed") if
                   getattr(run_cfg, k) != getattr(cfg, k)]
         if differ:

@@ -82,7 +82,7 @@ def cmd_train(args) -> int:
         cfg_file = run_dir / "config.toml"
         if not cfg_file.is_file():
             raise UserError(f"--resume {run_dir}: no config.toml there; is it a run directory?")
-        cfg = TrainConfig.load(cfg_file, args.set, iterations=args.iterations, runtime=args.runtime, until=args.until,
+        cfg = TrainConfig.load(cfg_file, args.set, saved=True, iterations=args.iterations, runtime=args.runtime, until=args.until,
                                actors=args.actors, metrics_port=args.metrics_port, mode=args.mode)
     else:
         cfg = TrainConfig.load(args.config, args.set, env=args.env, demos=args.demos, iterations=args.iterations,

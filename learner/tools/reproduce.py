@@ -36,7 +36,7 @@ def run_one(cfg: TrainConfig, run_dir: Path, *, address: str | None, eval_sample
     done_file = run_dir / "eval.json"
     saved_cfg = run_dir / "config.toml"
     if saved_cfg.is_file():
-        old = TrainConfig.load(saved_cfg)
+        old = TrainConfig.load(saved_cfg, saved=True)
         if old != cfg:
             diff = [k for k, v in cfg.to_dict().items() if old.to_dict().get(k) != v]
             raise ConfigError(f"{run_dir} holds a run with other settings ({', '.join(diff)}); "
