@@ -100,7 +100,7 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 300), ("eval_trajectories", 90),
                         ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide"),
                         ("actor_gate", True), ("disc_grad_penalty", 1.0),
-                        ("encoder_hide", "0,1,5,9,13,17")),
+                        ("encoder_hide", "0,1,5,9,13,17"), ("leader_features", True)),
               options=("leader_features",),
               why="The corrective term moves position histories; a Gymnasium observation is not one. 300 "
                   "episodes a style record in ~35 s; against 100 (3 seeds each, 700 iterations) they halved R-MSE "
@@ -122,7 +122,15 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "0.54 +- 0.08 to 0.68 +- 0.04 (every seed), the smallest style's share from 0.18 to 0.26, "
                   "at a cost in R-MSE (4.0e-3 to 9.0e-3) and "
                   "in a held-out code keeping its style (0.87 to 0.81); hiding the ego's x, y alone left the lane "
-                  "readable from the other cars (one seed: precision 0.46). " + _GATE_WHY),
+                  "readable from the other cars (one seed: precision 0.46). The observation has the car ahead "
+                  "in the ego's lane appended (leader_features: gap, closing speed, time headway); without "
+                  "it the samples judged aggressive followed 0.2-0.3 s closer than their demonstrations. "
+                  "With it (3 seeds, 700 iterations) a held-out code kept its style 0.88 from its recorded "
+                  "reset and 0.87 from a fresh one (0.81, 0.82), held-out codes from fresh resets were "
+                  "precise 0.71 (0.62), crashes fell from 0.025 to 0.006, and the aggressive headway came "
+                  "within 0.1 s; prior precision stayed (0.67 +- 0.02 against 0.68 +- 0.04, worst seed "
+                  "0.65 against 0.64), the smallest share 0.24 (0.26) and R-MSE rose from 9.0e-3 to "
+                  "10.1e-3. " + _GATE_WHY),
     TaskEntry(name="gym", module="gym", match="prefix",
               summary="any Gymnasium environment with a Box action, demonstrations from --demos (gym alone: the "
                       "environment the dataset records)",

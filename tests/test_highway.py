@@ -176,7 +176,8 @@ def test_the_encoder_hides_where_the_car_is_across_and_along_the_road():
     t = load_task(cfg, None, log=lambda m: None)
     expert = build_expert_arrays(t.train, window=cfg.window, history=t.spec.history)
     mask = build_nets(cfg, t.spec, expert).encoder.obs_mask
-    assert {int(c) for c in np.flatnonzero(mask.numpy() == 0)} == where and mask.numel() == highway.OBSERVED * per
+    assert {int(c) for c in np.flatnonzero(mask.numpy() == 0)} == where
+    assert mask.numel() == highway.OBSERVED * per + 3      # and the car ahead, seen (leader_features)
 
 
 def test_positions_are_dead_reckoned_from_the_observed_speed():
@@ -227,7 +228,7 @@ def test_highway_styles_trains_evaluates_and_generates(tmp_path, capsys):
     capsys.readouterr()
     assert main(["eval", str(run), "--samples", "6"]) == 0
     res = json.loads(capsys.readouterr().out)
-    assert res["environment"] == highway.ENV_ID and res["samples"] == 6
+    assert res["environment"] == highway.LEADER_ENV_ID and res["samples"] == 6     # leader_features
     assert set(res["mode_coverage"]) == {*highway.STYLE_NAMES, "none"}
     assert 0 <= res["precision"] <= 1 and 0 <= res["crash_rate"] <= 1 and res["r_mse"] >= 0
     assert res["success"] == pytest.approx(1 - res["crash_rate"])
@@ -253,7 +254,7 @@ def test_highway_styles_trains_evaluates_and_generates(tmp_path, capsys):
     assert main(["generate", str(run), "--samples", "3"]) == 0
     info = json.loads(capsys.readouterr().out)
     g = np.load(info["npz"])
-    assert g["observations"].shape[0] == 3 and g["observations"].shape[2] == 20
+    assert g["observations"].shape[0] == 3 and g["observations"].shape[2] == 23
     assert g["positions"].shape[:2] == g["observations"].shape[:2] and g["positions"].shape[2] == 2
     n = int(g["lengths"][0])
     np.testing.assert_allclose(g["positions"][0, : n + 1], highway.positions(g["observations"][0, : n + 1]))
@@ -376,7 +377,9 @@ def test_the_leader_environment_is_the_fast_one_with_the_features_appended():
 
 def test_leader_features_is_a_highway_styles_option_only():
     from common.config import ConfigError, TrainConfig
-    assert TrainConfig.from_mapping({"env": "highway-styles", "leader_features": True}).leader_features
+    assert TrainConfig.from_mapping({"env": "highway-styles"}).leader_features           # its default
+    assert not TrainConfig.from_mapping({"env": "highway-styles", "leader_features": False}).leader_features
+    assert task.spec(leader_features=False).obs_dim == 20 and task.spec(leader_features=True).obs_dim == 23
     for env in ("circle", "gym:Pendulum-v1", "maze3"):
         with pytest.raises(ConfigError, match="leader_features=True is an option of the task 'highway-styles' only"):
             TrainConfig.from_mapping({"env": env, "leader_features": True})
@@ -388,7 +391,7 @@ def test_a_dataset_trains_with_the_leader_features_and_is_judged_on_its_first_20
     capsys.readouterr()
     run = tmp_path / "run"
     assert main(["train", "--env", "highway-styles", "--demos", "mmgail/hw-lead-v0", "--iterations", "1",
-                 "--out", str(run), "--set", "heldout_fraction=0.34", "--set", "leader_features=true", *TINY]) == 0
+                 "--out", str(run), "--set", "heldout_fraction=0.34", *TINY]) == 0      # leader_features by default
     capsys.readouterr()
     assert main(["eval", str(run), "--samples", "3", "--no-figures"]) == 0
     res = json.loads(capsys.readouterr().out)
