@@ -4,7 +4,9 @@ other cars, 40 steps at 5 Hz), learned from demonstrations and generated from th
 - The environment is ``mmgail/highway-fast-v0`` (:mod:`common.highway`: ``highway-v0`` with a
   numpy Kinematics observation equal to the stock one), configured by
   :func:`learner.data.highway.env_kwargs`. Observation: the ego and the 4 nearest cars ahead,
-  (x, y, vx, vy) each, 20 values; action: acceleration and steering in [-1, 1].
+  (x, y, vx, vy) each, 20 values, and with ``leader_features`` (the default) the car ahead's gap,
+  closing speed and time headway after them (``mmgail/highway-leader-v0``,
+  :mod:`common.highway_obs`); action: acceleration and steering in [-1, 1].
 - The demonstrations are recorded when the run starts by the IDM + MOBIL expert of each style
   (``demos_per_mode`` episodes a style from ``demo_seed``; the held-out set from
   ``heldout_seed``), or read from ``demos`` (a Minari dataset that ``mmgail demos --env
