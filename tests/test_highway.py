@@ -251,6 +251,11 @@ def test_highway_styles_trains_evaluates_and_generates(tmp_path, capsys):
     assert ref["precision"] == pytest.approx(float(np.mean(j.precise)))
     assert ref["label_agreement"] == pytest.approx(float(np.mean(j.labels == fresh.modes)))
     assert ref["mode_coverage"]["cautious"] == pytest.approx(float(np.mean(j.labels == 2)))
+    conf = ref["confusion"]                   # rows: the recorded style; columns: the judged one
+    for a, na in enumerate(highway.STYLE_NAMES):
+        assert sum(conf[na].values()) == int(np.sum(fresh.modes == a))
+        for b, nb in enumerate(highway.STYLE_NAMES):
+            assert conf[na][nb] == int(np.sum((fresh.modes == a) & (j.labels == b)))
     assert main(["generate", str(run), "--samples", "3"]) == 0
     info = json.loads(capsys.readouterr().out)
     g = np.load(info["npz"])

@@ -292,7 +292,8 @@ def _code_transfer(run, held, z: np.ndarray, rng: np.random.Generator) -> dict:
 def _expert_reference(run, held, samples: int, seed: int) -> dict:
     """The expert's own episodes (as many a mode as make ``samples``, fresh reset seeds) judged as
     the prior samples are: the precision, shares and crash rate the task's rule gives the process
-    that made the data."""
+    that made the data, and its confusion (per recorded mode, how many episodes the rule gives
+    each mode): the shares a perfect imitator of a uniform mix would get."""
     from learner.eval.evaluate import part_rng
     info, spec, cfg = run.task.gym, run.task.spec, run.cfg
     names = list(info.mode_names)
@@ -308,7 +309,9 @@ def _expert_reference(run, held, samples: int, seed: int) -> dict:
     return {"episodes": len(episodes), "record_seed": rec_seed, "precision": float(np.mean(j.precise)),
             "mode_coverage": {n: float(np.mean(labels == m)) for m, n in enumerate(names)},
             "label_agreement": float(np.mean(labels == rec.modes)), "crash_rate": float(np.mean(ended)),
-            "precision_by_mode": {n: float(np.mean(j.precise[rec.modes == m])) for m, n in enumerate(names)}}
+            "precision_by_mode": {n: float(np.mean(j.precise[rec.modes == m])) for m, n in enumerate(names)},
+            "confusion": {n: {o: int(np.sum((rec.modes == m) & (labels == k))) for k, o in enumerate(names)}
+                          for m, n in enumerate(names)}}
 
 
 def _interpolation(run, means, wmodes, names, low, high, figures_dir, rng) -> dict:
