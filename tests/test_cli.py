@@ -401,3 +401,58 @@ def test_a_change_in_one_evaluation_part_moves_no_number_of_another(tmp_path, ca
     for key in ("s_mse", "precision", "mode_coverage"):
         assert after[key] == before[key], key
     assert after["r_mse"] != before["r_mse"]        # the reconstructions' own numbers did move
+
+
+_GAP_SCRIPT = """
+import os, signal, sys, time
+import learner.tools.reproduce as rp
+real = rp.train
+def train(*a, **k):
+    out = real(*a, **k)
+    os.kill(os.getpid(), getattr(signal, sys.argv[1]))   # between the training and its evaluation
+    time.sleep(60)                                       # only the signal ends this wait early
+    return out
+rp.train = train
+from learner.tools.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+@pytest.mark.parametrize("sig,runtime", [("SIGINT", "inline"), ("SIGTERM", "ray")])
+def test_reproduce_stops_on_a_signal_between_two_runs(tmp_path, sig, runtime):
+    """A reproduce started in the background by a script inherits SIGINT ignored, and a local Ray
+    start leaves Ray's SIGTERM handler (sys.exit) behind it: either signal, sent between a
+    training and the next step, must still end reproduce as an interruption it can resume from."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "repro"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop("RAY_ADDRESS", None)
+    args = ["reproduce", "--env", "circle", "--seeds", "1", "--models", "gail", "--runtime", runtime,
+            "--out", str(out), "--set", "iterations=2", "--set", "demos_per_mode=8", "--set", "actors=2",
+            "--set", "horizon=16", "--set", "minibatch=16", "--set", "disc_minibatch=16",
+            "--set", "eval_trajectories=6", "--set", "eval_samples=4", "--set", "metrics_port=-1"]
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-c", _GAP_SCRIPT, sig, *args], cwd=root, env=env, capture_output=True,
+                          text=True, timeout=240, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    assert proc.returncode == 130, (proc.returncode, proc.stderr[-2000:])
+    assert "reproduce interrupted; rerun the same command to continue" in proc.stderr
+    assert time.monotonic() - t0 < 55                     # the 60 s wait was cut short
+    assert list((out / "gail-seed0" / "checkpoints").glob("ckpt_*.pt"))   # the training is kept
+    assert not (out / "gail-seed0" / "eval.json").exists()
+
+
+def test_stop_signals_restores_the_handlers_it_replaced():
+    import signal
+    from learner.tools.cli import stop_signals
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with stop_signals():
+        assert signal.getsignal(signal.SIGINT) is signal.getsignal(signal.SIGTERM) is not signal.default_int_handler
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGTERM)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before

@@ -22,6 +22,8 @@ validated on arrival (a bad message is dropped and counted by reason, never fata
 from __future__ import annotations
 
 import os
+import signal
+import threading
 import time
 from collections import deque
 from contextlib import ExitStack
@@ -225,6 +227,10 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
         mport = _serve_metrics(tel, cfg, log)   # first: a busy port fails before the run dir is written
         s = TrainingSession.open(cfg, run_dir, resume=resume, runtime=f"ray ({cfg.mode})", log=log)
         stack.callback(s.close)
+        sigterm = signal.getsignal(signal.SIGTERM) if threading.current_thread() is threading.main_thread() else None
+        if sigterm is not None:
+            # ray.init installs its own SIGTERM handler (sys.exit) and leaves it after shutdown
+            stack.callback(signal.signal, signal.SIGTERM, sigterm)
         if connect_ray(cfg, address, log, object_store_bytes=local_object_store_bytes(cfg, s.expert.nbytes)):
             import ray
             stack.callback(stop_watchdog, start_watchdog())   # runs after ray.shutdown (LIFO)

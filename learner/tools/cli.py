@@ -6,7 +6,10 @@ import argparse
 import json
 import math
 import re
+import signal
 import sys
+import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 from common.atomic import atomic_write_text
@@ -425,16 +428,42 @@ def _protect_codes(argv: list[str]) -> list[str]:
     return out
 
 
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+@contextmanager
+def stop_signals():
+    """SIGINT and SIGTERM end a command as Ctrl-C does (KeyboardInterrupt: cleanups run, the
+    command says it was interrupted), whatever the process inherited. A job started in the
+    background by a script inherits SIGINT ignored, and a Ray start leaves its own SIGTERM handler
+    (``sys.exit``) behind; without this, ``kill -INT`` between two trainings of ``reproduce`` did
+    nothing. Training itself replaces both with its graceful stop (``learner.runtime.loop.StopFlag``)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {sig: signal.signal(sig, _interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = _protect_codes(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     if getattr(args, "interpolate_from", None) is not None:
         args.interpolate = [args.interpolate_from, args.interpolate_to]
     try:
-        return args.func(args)
+        with stop_signals():
+            return args.func(args)
     except _user_errors() as exc:
         print(f"mmgail {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"mmgail {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
