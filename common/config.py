@@ -124,6 +124,9 @@ class TrainConfig:
                                "ahead in the ego's lane, the closing speed and the time headway "
                                "(common/highway_obs.py), for the policy, the discriminator and the encoder alike; "
                                "other tasks reject it.", area="data")
+    lane_features: bool = _f(False, "highway-styles with leader_features: append six more columns, for the lane on "
+                             "each side of the ego's whether it exists, the gap to the nearest car seen in it and "
+                             "that car's closing speed (common/highway_obs.py); other tasks reject it.", area="data")
     # --- pose data of the motion task ---------------------------------------------------------
     motion_source: str = _f("procedural", "Pose data of the motion task: 'procedural' (built-in walk/run "
                             "generator), an AMASS .npz or BVH file, or a directory of them.", area="pose")

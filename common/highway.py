@@ -26,10 +26,12 @@ from highway_env.envs.highway_env import HighwayEnv
 from highway_env.road.lane import AbstractLane
 from highway_env.vehicle.kinematics import Vehicle
 
-from common.highway_obs import CLOSING_SCALE, KINEMATICS_DIM, LEADER_NAMES, V_RANGE, with_leader_features
+from common.highway_obs import (CLOSING_SCALE, KINEMATICS_DIM, LANE_NAMES, LEADER_NAMES, V_RANGE, with_lane_features,
+                                with_leader_features)
 
 ENV_ID = "mmgail/highway-fast-v0"
 LEADER_ENV_ID = "mmgail/highway-leader-v0"
+LANES_ENV_ID = "mmgail/highway-lanes-v0"
 
 
 class FastKinematics(KinematicObservation):
@@ -88,22 +90,30 @@ class HighwayFastEnv(HighwayEnv):
 
 class LeaderFeatures(gymnasium.ObservationWrapper):
     """The flat Kinematics observation (20 values) with the three features of the car ahead in the
-    ego's lane appended (:func:`common.highway_obs.with_leader_features`): a Box of 23 float32."""
+    ego's lane appended (:func:`common.highway_obs.with_leader_features`): a Box of 23 float32;
+    with ``lanes``, also the six features of the lanes beside it
+    (:func:`common.highway_obs.with_lane_features`): 29."""
 
-    def __init__(self, env):
+    def __init__(self, env, lanes: bool = False):
         super().__init__(env)
         space = env.observation_space
+        env_id = LANES_ENV_ID if lanes else LEADER_ENV_ID
         if int(np.prod(space.shape)) != KINEMATICS_DIM:
-            raise ValueError(f"{LEADER_ENV_ID} needs a Kinematics observation of {KINEMATICS_DIM} values "
+            raise ValueError(f"{env_id} needs a Kinematics observation of {KINEMATICS_DIM} values "
                              f"(5 vehicles x (x, y, vx, vy)), got shape {space.shape}")
-        low = np.concatenate([np.full(KINEMATICS_DIM, -1.0), np.array([0.0, -V_RANGE / CLOSING_SCALE, 0.0])])
-        high = np.concatenate([np.full(KINEMATICS_DIM, 1.0), np.array([1.0, V_RANGE / CLOSING_SCALE, 1.0])])
-        self.observation_space = gymnasium.spaces.Box(low.astype(np.float32), high.astype(np.float32),
-                                                      dtype=np.float32)
-        self.feature_names = LEADER_NAMES
+        closing = V_RANGE / CLOSING_SCALE
+        low = [np.full(KINEMATICS_DIM, -1.0), np.array([0.0, -closing, 0.0])]
+        high = [np.full(KINEMATICS_DIM, 1.0), np.array([1.0, closing, 1.0])]
+        if lanes:
+            low += [np.array([0.0, -1.0, -closing] * 2)]
+            high += [np.array([1.0, 1.0, closing] * 2)]
+        self.observation_space = gymnasium.spaces.Box(np.concatenate(low).astype(np.float32),
+                                                      np.concatenate(high).astype(np.float32), dtype=np.float32)
+        self.feature_names = LEADER_NAMES + (LANE_NAMES if lanes else ())
+        self._features = with_lane_features if lanes else with_leader_features
 
     def observation(self, observation):
-        return with_leader_features(np.asarray(observation, dtype=np.float32).reshape(-1))
+        return self._features(np.asarray(observation, dtype=np.float32).reshape(-1))
 
 
 def make_leader_env(**kwargs):
@@ -111,7 +121,14 @@ def make_leader_env(**kwargs):
     return LeaderFeatures(HighwayFastEnv(**kwargs))
 
 
+def make_lanes_env(**kwargs):
+    """:class:`HighwayFastEnv` in :class:`LeaderFeatures` with the lanes beside the ego's too."""
+    return LeaderFeatures(HighwayFastEnv(**kwargs), lanes=True)
+
+
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point=f"{__name__}:HighwayFastEnv")
 if LEADER_ENV_ID not in gymnasium.registry:
     gymnasium.register(id=LEADER_ENV_ID, entry_point=f"{__name__}:make_leader_env")
+if LANES_ENV_ID not in gymnasium.registry:
+    gymnasium.register(id=LANES_ENV_ID, entry_point=f"{__name__}:make_lanes_env")

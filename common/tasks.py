@@ -101,7 +101,7 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                         ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide"),
                         ("actor_gate", True), ("disc_grad_penalty", 1.0),
                         ("encoder_hide", "0,1,5,9,13,17"), ("leader_features", True)),
-              options=("leader_features",),
+              options=("leader_features", "lane_features"),
               why="The corrective term moves position histories; a Gymnasium observation is not one. 300 "
                   "episodes a style record in ~35 s; against 100 (3 seeds each, 700 iterations) they halved R-MSE "
                   "(7.4e-3 to 4.0e-3) and raised a held-out code keeping its style from 0.82 to 0.87 on every "

@@ -391,6 +391,126 @@ def test_leader_features_is_a_highway_styles_option_only():
     assert not TrainConfig.from_mapping({"env": "circle", "leader_features": False}).leader_features
 
 
+# ---------------------------------------------------------------------------------------------
+# lane_features: the lanes beside the ego's, appended after the leader features
+# ---------------------------------------------------------------------------------------------
+
+
+def _lanes_by_hand(flat):
+    """The six lane features of one flat observation (20,), by a plain loop over the four rows."""
+    ego_y, ego_vx = flat[1] * highway.Y_RANGE, flat[2] * highway.V_RANGE
+    lane = min(max(int(round(ego_y / 4.0)), 0), 2)
+    out = []
+    for side in (-1, 1):
+        if not 0 <= lane + side <= 2:
+            out += [0.0, 0.0, 0.0]
+            continue
+        best = None
+        for car in range(1, highway.OBSERVED):
+            row = flat[4 * car: 4 * car + 4]
+            dx, dy, dvx = row[0] * highway.X_RANGE, row[1] * highway.Y_RANGE, row[2] * highway.V_RANGE
+            if any(v != 0 for v in row) and abs(dy - 4.0 * side) < 2.0 and (best is None or dx < best[0]):
+                best = (dx, dvx)
+        out += [1.0, 1.0, 0.0] if best is None else [1.0, best[0] / 200.0, -best[1] / 10.0]
+    del ego_vx
+    return out
+
+
+def test_lane_features_against_hand_values():
+    from common.highway_obs import lane_features
+    o = _obs([(0, 4, 20, 0), (0, 0.3, 25, 0), (0, 7.6, 20, 0), (0, 4, 20, 0)],
+             [[(40, -4.5, -5, 0), (-6, 3.0, 2, 0), (20, 4.2, 0, 0), (80, -3.8, 0, 0)],   # middle lane
+              [(30, 4.0, 5, 0)],                  # the left edge: no left lane; right 30 m ahead, opening 5 m/s
+              [(50, -4.1, 0, 0)],                 # the right edge; left 50 m ahead, same speed
+              [(10, 0.0, 0, 0)]])                 # only a car ahead in its own lane
+    f = lane_features(o)
+    assert f.dtype == np.float32 and f.shape == (4, 6)
+    np.testing.assert_allclose(f, [[1, 0.2, 0.5, 1, -0.03, -0.2],
+                                   [0, 0, 0, 1, 0.15, -0.5],
+                                   [1, 0.25, 0, 0, 0, 0],
+                                   [1, 1, 0, 1, 1, 0]], atol=1e-6)
+
+
+def test_lane_features_equal_a_plain_loop_on_random_traffic():
+    from common.highway_obs import with_lane_features, with_leader_features
+    rng = np.random.default_rng(5)
+    o = rng.uniform(-0.6, 0.6, (400, 20))
+    o[:, 1] = rng.uniform(-0.05, 0.72, 400)                       # the ego's y: every lane, and between
+    o[:, 4::4] = rng.uniform(-0.05, 0.6, (400, 4))
+    o[:, 5::4] = rng.uniform(-0.75, 0.75, (400, 4))               # relative y within two lanes either side
+    gone = rng.random((400, 4)) < 0.2
+    for car in range(4):
+        o[gone[:, car], 4 * (car + 1): 4 * (car + 2)] = 0.0
+    o = o.astype(np.float32)
+    out = with_lane_features(o)
+    assert out.shape == (400, 29) and np.array_equal(out[:, :23], with_leader_features(o))
+    want = np.array([_lanes_by_hand(r.astype(np.float64)) for r in o])
+    np.testing.assert_allclose(out[:, 23:], want, atol=1e-6)
+    for j in (0, 3):                                              # edges, free lanes and cars beside all occur
+        assert 0.1 < np.mean(want[:, j] == 0) < 0.6
+        assert 0.05 < np.mean(want[:, j + 1] == 1.0) < 0.9 and np.any((want[:, j + 1] > 0) & (want[:, j + 1] < 1))
+    with pytest.raises(ValueError, match="20 columns"):
+        with_lane_features(o[:, :16])
+
+
+def test_the_lanes_environment_is_the_fast_one_with_both_feature_sets_appended():
+    from common.highway_obs import LANE_NAMES, LEADER_NAMES, with_lane_features
+    fast = highway.make_env()
+    lanes = gymnasium.make(highway.LANES_ENV_ID, max_episode_steps=highway.MAX_STEPS, **highway.env_kwargs())
+    assert lanes.observation_space.shape == (29,)
+    assert lanes.get_wrapper_attr("feature_names") == LEADER_NAMES + LANE_NAMES
+    rng = np.random.default_rng(2)
+    seen = np.zeros(6)
+    try:
+        for ep in range(2):
+            expert = highway.StyleExpert(highway.STYLES[ep])
+            of, _ = fast.reset(seed=50 + ep)
+            ol, _ = lanes.reset(seed=50 + ep)
+            expert.reset(fast)
+            steps = 0
+            while True:
+                assert ol.dtype == np.float32 and np.array_equal(ol, with_lane_features(of.reshape(-1)))
+                assert lanes.observation_space.contains(ol)
+                seen += ol[23:] != 0
+                a = (expert(fast) if steps < 25 else rng.uniform(-1, 1, 2)).astype(np.float32)
+                rf, rl = fast.step(a), lanes.step(a)
+                of, ol = rf[0], rl[0]
+                assert rf[1:4] == rl[1:4]
+                steps += 1
+                if rf[2] or rf[3]:
+                    break
+    finally:
+        fast.close()
+        lanes.close()
+    assert seen[[0, 1, 3, 4]].min() > 0                          # real traffic fills the lane columns
+
+
+def test_lane_features_is_a_highway_styles_option_that_needs_the_leader_features():
+    from common.config import ConfigError, TrainConfig
+    assert not TrainConfig.from_mapping({"env": "highway-styles"}).lane_features          # off by default
+    assert task.spec(leader_features=True, lane_features=True).obs_dim == 29
+    with pytest.raises(ConfigError, match="lane_features=True needs leader_features=True"):
+        task.spec(leader_features=False, lane_features=True)
+    with pytest.raises(ConfigError, match="lane_features=True is an option of the task 'highway-styles' only"):
+        TrainConfig.from_mapping({"env": "circle", "lane_features": True})
+
+
+def test_a_run_with_the_lane_features_trains_and_is_judged_on_its_first_20_columns(tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["train", "--env", "highway-styles", "--iterations", "1", "--out", str(run),
+                 "--set", "lane_features=true", *TINY]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(run), "--samples", "3", "--no-figures"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["environment"] == highway.LANES_ENV_ID and len(res["sample_statistics"]) == 3
+    assert main(["generate", str(run), "--samples", "2"]) == 0
+    g = np.load(json.loads(capsys.readouterr().out)["npz"])
+    n = int(g["lengths"][0])
+    o = g["observations"][0, : n + 1]
+    from common.highway_obs import with_lane_features
+    assert o.shape[1] == 29 and np.array_equal(o, with_lane_features(o[:, :20]))
+
+
 def test_a_dataset_trains_with_the_leader_features_and_is_judged_on_its_first_20_columns(tmp_path, capsys):
     assert main(["demos", "--env", "highway-styles", "--per-mode", "3", "--out", "mmgail/hw-lead-v0"]) == 0
     capsys.readouterr()

@@ -33,13 +33,14 @@ import numpy as np
 
 from common.demos import DemoFileError, frozen_copy
 from common.highway_obs import (FEATURES, KINEMATICS_DIM, LANE_WIDTH, OBSERVED, V_RANGE, X_RANGE, Y_RANGE,  # noqa: F401
-                                leader, with_leader_features)
+                                leader, with_lane_features, with_leader_features)
 
 ENV_MODULE = "common.highway"
 ENV_ID = "mmgail/highway-fast-v0"
 LEADER_ENV_ID = "mmgail/highway-leader-v0"
-"""The ids that :mod:`common.highway` registers: the observation alone, and with the features of
-the car ahead appended (:mod:`common.highway_obs`)."""
+LANES_ENV_ID = "mmgail/highway-lanes-v0"
+"""The ids that :mod:`common.highway` registers: the observation alone, with the features of the
+car ahead appended, and with those of the lanes beside too (:mod:`common.highway_obs`)."""
 EXTRA = "highway"
 POLICY_HZ = 5
 DURATION_S = 8

@@ -6,7 +6,8 @@ other cars, 40 steps at 5 Hz), learned from demonstrations and generated from th
   :func:`learner.data.highway.env_kwargs`. Observation: the ego and the 4 nearest cars ahead,
   (x, y, vx, vy) each, 20 values, and with ``leader_features`` (the default) the car ahead's gap,
   closing speed and time headway after them (``mmgail/highway-leader-v0``,
-  :mod:`common.highway_obs`); action: acceleration and steering in [-1, 1].
+  :mod:`common.highway_obs`), and with ``lane_features`` the lanes beside the ego's
+  (``mmgail/highway-lanes-v0``); action: acceleration and steering in [-1, 1].
 - The demonstrations are recorded when the run starts by the IDM + MOBIL expert of each style
   (``demos_per_mode`` episodes a style from ``demo_seed``; the held-out set from
   ``heldout_seed``), or read from ``demos`` (a Minari dataset that ``mmgail demos --env
@@ -57,24 +58,29 @@ SD_MIN = (0.1, 0.1, 0.05)
 demonstration."""
 
 
-def spec(max_steps: int = highway.MAX_STEPS, leader_features: bool = False):
-    """The environment's spec: the stock observation (20 values), or with the features of the car
-    ahead appended (23; ``leader_features``)."""
-    env_id = highway.LEADER_ENV_ID if leader_features else highway.ENV_ID
+def spec(max_steps: int = highway.MAX_STEPS, leader_features: bool = False, lane_features: bool = False):
+    """The environment's spec: the stock observation (20 values), with the features of the car
+    ahead appended (23; ``leader_features``), and with those of the lanes beside too (29;
+    ``lane_features``, which needs ``leader_features``)."""
+    if lane_features and not leader_features:
+        raise ConfigError("lane_features=True needs leader_features=True (its columns follow the car ahead's)")
+    env_id = (highway.LANES_ENV_ID if lane_features else highway.LEADER_ENV_ID) if leader_features else highway.ENV_ID
     return gym_task.probe(NAME, env_id, highway.env_kwargs(), max_steps, module=highway.ENV_MODULE,
                           extra=highway.EXTRA)
 
 
-def observed(rec: gym_task.Recorded, leader_features: bool) -> gym_task.Recorded:
+def observed(rec: gym_task.Recorded, leader_features: bool, lane_features: bool = False) -> gym_task.Recorded:
     """Demonstrations as the environment of :func:`spec` observes them: recorded and written in the
-    stock layout, with the leader features appended where the task's environment appends them."""
+    stock layout, with the leader (and lane) features appended where the task's environment
+    appends them."""
     if not leader_features:
         return rec
     width = {o.shape[1] for o in rec.observations}
     if width != {highway.KINEMATICS_DIM}:
         raise DemoFileError(f"{rec.source}: {NAME} demonstrations have {highway.KINEMATICS_DIM} observation values "
                             f"a step (5 vehicles x (x, y, vx, vy)), got {sorted(width)}")
-    return dataclasses.replace(rec, observations=tuple(highway.with_leader_features(o) for o in rec.observations))
+    add = highway.with_lane_features if lane_features else highway.with_leader_features
+    return dataclasses.replace(rec, observations=tuple(add(o) for o in rec.observations))
 
 
 def record_episodes(per_mode: int, seed: int, max_steps: int = highway.MAX_STEPS, expert: str = EXPERTS[0]):
@@ -239,20 +245,21 @@ def run_name(cfg: TrainConfig) -> str:
 
 
 def load(cfg: TrainConfig, run_dir=None, *, log=print, must_have_manifold: bool = False) -> Task:
-    lead = cfg.leader_features
-    s = spec(cfg.max_steps or highway.MAX_STEPS, lead)
+    lead, lanes = cfg.leader_features, cfg.lane_features
+    s = spec(cfg.max_steps or highway.MAX_STEPS, lead, lanes)
     if cfg.demos:
         rec = gym_task.read_demos(cfg.demos, min_length=cfg.window)
         if rec.modes is None:
             raise DemoFileError(f"{rec.source}: {NAME} needs each episode's style in the dataset's metadata "
                                 "(mmgail demos --env highway-styles writes it); train on it with --env gym instead")
-        return gym_task.build_gym_task(cfg, s, observed(rec, lead), None, info=INFO)
+        return gym_task.build_gym_task(cfg, s, observed(rec, lead, lanes), None, info=INFO)
     if cfg.heldout_seed == cfg.demo_seed:
         raise ConfigError("heldout_seed must differ from demo_seed (the held-out set would equal training data)")
     log(f"{NAME}: recording {cfg.demos_per_mode} expert episodes per style (demo_seed {cfg.demo_seed}) "
         "and the held-out set")
-    train = observed(record(cfg.demos_per_mode, cfg.demo_seed, s.max_steps), lead)
+    train = observed(record(cfg.demos_per_mode, cfg.demo_seed, s.max_steps), lead, lanes)
     held = observed(record(max(1, math.ceil(cfg.eval_trajectories / len(MODE_NAMES))), cfg.heldout_seed,
-                           s.max_steps), lead)
-    info = dataclasses.replace(INFO, expert=lambda per_mode, seed: observed(record(per_mode, seed, s.max_steps), lead))
+                           s.max_steps), lead, lanes)
+    info = dataclasses.replace(INFO, expert=lambda per_mode, seed: observed(record(per_mode, seed, s.max_steps),
+                                                                          lead, lanes))
     return gym_task.build_gym_task(cfg, s, train, held, info=info)
