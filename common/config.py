@@ -124,9 +124,11 @@ class TrainConfig:
                                "ahead in the ego's lane, the closing speed and the time headway "
                                "(common/highway_obs.py), for the policy, the discriminator and the encoder alike; "
                                "other tasks reject it.", area="data")
-    lane_features: bool = _f(False, "highway-styles with leader_features: append six more columns, for the lane on "
-                             "each side of the ego's whether it exists, the gap to the nearest car seen in it and "
-                             "that car's closing speed (common/highway_obs.py); other tasks reject it.", area="data")
+    lane_features: bool = _f(False, "highway-styles with leader_features: append six more columns (23-28), for the "
+                             "lane on each side of the ego's whether it exists, the gap to the nearest car seen in it "
+                             "and that car's closing speed (common/highway_obs.py), for the policy and the "
+                             "discriminator; the task's encoder_hide keeps them from the encoder (they tell the "
+                             "lane). Without them set encoder_hide=0,1,5,9,13,17. Other tasks reject it.", area="data")
     # --- pose data of the motion task ---------------------------------------------------------
     motion_source: str = _f("procedural", "Pose data of the motion task: 'procedural' (built-in walk/run "
                             "generator), an AMASS .npz or BVH file, or a directory of them.", area="pose")
@@ -417,6 +419,10 @@ class TrainConfig:
             if value != default:
                 raise ConfigError(f"{key}={value!r} is an option of the task {owner!r} only; env={self.env!r} "
                                   f"takes {key}={default!r}")
+        if self.lane_features and not self.leader_features:
+            raise ConfigError("lane_features=True needs leader_features=True (its columns follow the car ahead's); "
+                              "for the stock 20-column observation set leader_features=false, lane_features=false "
+                              "and encoder_hide=0,1,5,9,13,17")
         if self.until:
             parse_until(self.until)
             if not self.eval_every:

@@ -100,7 +100,8 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
               defaults=(("corrective_coef", 0.0), ("demos_per_mode", 300), ("eval_trajectories", 90),
                         ("eval_samples", 120), ("eval_every", 0), ("encoder_constants", "hide"),
                         ("actor_gate", True), ("disc_grad_penalty", 1.0),
-                        ("encoder_hide", "0,1,5,9,13,17"), ("leader_features", True)),
+                        ("encoder_hide", "0,1,5,9,13,17,23,24,25,26,27,28"), ("leader_features", True),
+                        ("lane_features", True)),
               options=("leader_features", "lane_features"),
               why="The corrective term moves position histories; a Gymnasium observation is not one. 300 "
                   "episodes a style record in ~35 s; against 100 (3 seeds each, 700 iterations) they halved R-MSE "
@@ -130,7 +131,15 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
                   "precise 0.71 (0.62), crashes fell from 0.025 to 0.006, and the aggressive headway came "
                   "within 0.1 s; prior precision stayed (0.67 +- 0.02 against 0.68 +- 0.04, worst seed "
                   "0.65 against 0.64), the smallest share 0.24 (0.26) and R-MSE rose from 9.0e-3 to "
-                  "10.1e-3. " + _GATE_WHY),
+                  "10.1e-3. The lanes beside the ego's are appended too (lane_features: whether each "
+                  "exists, the gap to the nearest car seen in it, its closing speed), hidden from the encoder "
+                  "with the lateral positions because they tell the lane. The aggressive samples had lost "
+                  "their speed in the overtakes, where the policy had to find the next lane's cars among "
+                  "unordered rows. With them (3 seeds, 700 iterations) precision rose from 0.67 +- 0.02 to "
+                  "0.74 +- 0.03 (worst seed 0.72 against 0.65), the smallest share from 0.24 to 0.27 (worst "
+                  "0.25 against 0.22), crashes 0.006 to 0.000, the aggressive samples from 25.2-25.5 to "
+                  "25.8-26.0 m/s, R-MSE 10.1e-3 to 9.0e-3; a held-out code kept its style 0.87 (0.88), "
+                  "0.82 on one seed. " + _GATE_WHY),
     TaskEntry(name="gym", module="gym", match="prefix",
               summary="any Gymnasium environment with a Box action, demonstrations from --demos (gym alone: the "
                       "environment the dataset records)",

@@ -36,7 +36,8 @@ def encoder_hidden_columns(cfg: TrainConfig, expert: ExpertArrays) -> tuple[int,
     obs_dim = expert.states.shape[1]
     if named and named[-1] >= obs_dim:
         raise ConfigError(f"encoder_hide: column {named[-1]} does not exist: the observation has {obs_dim} "
-                          f"columns (0-{obs_dim - 1})")
+                          f"columns (0-{obs_dim - 1}); a task's default names the columns of its default "
+                          f"observation, so set encoder_hide too where an option removes columns")
     constants = episode_constant_columns(expert) if cfg.encoder_constants == "hide" else ()
     return tuple(sorted(set(constants) | set(named)))
 
