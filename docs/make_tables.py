@@ -57,10 +57,10 @@ TABLES = (
             "landed_defaults_part_streams"),
     ), ("s_mse", "r_mse", "precision", "success", "min_share")),
     Table("highway", "highway-styles", (
-        Row("defaults (the car ahead in the observation, `leader_features`), 700 iterations",
+        Row("defaults (the lanes beside in the observation, `lane_features`), 700 iterations",
+            "results_highway_lanes_2026-12-24.json", "lane_features, 700 iterations (3 seeds)"),
+        Row("before: the car ahead alone (`leader_features`), 700 iterations",
             "results_highway_leader_2026-12-21.json", "leader_features, 700 iterations (3 seeds)"),
-        Row("before: without it (the encoder hides lateral positions), 700 iterations",
-            "results_highway_hide_2026-12-21.json", "encoder_hide 0,1,5,9,13,17, 700 iterations (3 seeds)"),
     ), ("precision", "min_share", "crash", "s_mse", "r_mse")),
     Table("motion", "motion", (
         Row("defaults (one seed so far)", "results_motion_2026-12-20.json", "defaults (2026-12-20)"),
