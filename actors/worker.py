@@ -22,7 +22,7 @@ from common.envs import KinematicSpec
 from common.gaussian import reparameterize
 from common.numpy_policy import NumpyActorModel
 from common.trajectory import PRIOR_WINDOW, Rollout
-from common.expert_arrays import ExpertArrays, nearest_demonstration
+from common.expert_arrays import ExpertArrays, demonstration_codes, nearest_demonstration
 
 
 @dataclass(frozen=True)
@@ -126,13 +126,13 @@ class RolloutWorker:
     def _code_starts(self, win: np.ndarray, z: np.ndarray) -> np.ndarray:
         """``start_from_code``: an episode coded from a demonstration's window starts at that
         demonstration's first point; a prior-coded one at the first point of the demonstration
-        whose code (the mean code of its first window, with the current weights) is nearest."""
+        whose address code (:func:`demonstration_codes`, with the current weights) is nearest."""
         x, points = self.expert, self.spec.start_points
         traj = x.window_trajectory(np.maximum(win, 0))
         prior = win == PRIOR_WINDOW
         if prior.any():
             if self._demo_codes is None:
-                self._demo_codes = self.model.encode(x.window_features(x.window_offsets[:-1]))[0]
+                self._demo_codes = demonstration_codes(lambda f: self.model.encode(f)[0], x)
             traj = traj.copy()
             traj[prior] = nearest_demonstration(z[prior], self._demo_codes)
         return np.asarray(points[traj], dtype=np.float64)

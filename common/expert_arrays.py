@@ -89,10 +89,33 @@ class ExpertArrays:
         return feats.reshape(len(idx), -1)
 
 
+ADDRESS_WINDOWS = 8   # windows per demonstration in its address code (``address_windows``)
+
+
+def address_windows(arrays: ExpertArrays, per: int = ADDRESS_WINDOWS) -> np.ndarray:
+    """(N, per) int64: ``per`` windows of each demonstration, evenly spaced from its first window
+    to its last (repeated where a demonstration has fewer windows than ``per``)."""
+    first = arrays.window_offsets[:-1].astype(np.float64)
+    last = arrays.window_offsets[1:].astype(np.float64) - 1.0
+    frac = np.linspace(0.0, 1.0, per)[None, :]
+    return np.rint(first[:, None] + frac * (last - first)[:, None]).astype(np.int64)
+
+
+def demonstration_codes(encode_mean, arrays: ExpertArrays, per: int = ADDRESS_WINDOWS) -> np.ndarray:
+    """(N, latent) float64: each demonstration's address code, the mean over
+    :func:`address_windows` of the encoder's mean code. ``encode_mean`` maps window features
+    (n, window_dim) to the encoder's means (n, latent). One window is a poor address where the
+    modes' first windows look alike (modes that start near each other); the whole path tells
+    them apart."""
+    idx = address_windows(arrays, per)
+    mu = np.asarray(encode_mean(arrays.window_features(idx.reshape(-1))), dtype=np.float64)
+    return mu.reshape(idx.shape[0], idx.shape[1], -1).mean(axis=1)
+
+
 def nearest_demonstration(z: np.ndarray, demo_codes: np.ndarray) -> np.ndarray:
     """``start_from_code``'s rule, shared by the actors and evaluation: for each code in ``z``
-    (n, latent), the demonstration whose code (``demo_codes`` (N, latent): the mean code of each
-    demonstration's first window, ``ExpertArrays.window_offsets[:-1]``) is nearest."""
+    (n, latent), the demonstration whose address code (``demo_codes`` (N, latent), from
+    :func:`demonstration_codes`) is nearest."""
     z = np.asarray(z, dtype=np.float64)
     codes = np.asarray(demo_codes, dtype=np.float64)
     return ((z[:, None, :] - codes[None, :, :]) ** 2).sum(-1).argmin(axis=1)

@@ -165,10 +165,24 @@ def test_between_episodes_code_episodes_between_two_demonstrations():
                       rules=EpisodeRules(prior_episodes=0.5, between_episodes=0.6))
 
 
+def test_address_windows_are_evenly_spaced_and_codes_average_them():
+    """A demonstration's address: per windows from its first to its last, by hand on two ragged
+    demonstrations (10 and 3 windows), and the code the mean of the encoder's means over them."""
+    from common.expert_arrays import ExpertArrays, address_windows, demonstration_codes
+    states = np.arange(15 * 2, dtype=np.float32).reshape(15, 2)
+    arrays = ExpertArrays(states=states, actions=np.zeros((15, 1), np.float32),
+                          step_offsets=np.array([0, 11, 15]), window_offsets=np.array([0, 10, 13]), window=2)
+    assert address_windows(arrays, 4).tolist() == [[0, 3, 6, 9], [10, 11, 11, 12]]
+    first_state = lambda f: f[:, :2] * np.array([1.0, -1.0])      # a stand-in encoder: the window's first state
+    codes = demonstration_codes(first_state, arrays, 4)
+    rows = np.array([[0, 3, 6, 9], [11, 12, 12, 13]])              # window w of demo 1 starts at row 11 + (w - 10)
+    assert np.allclose(codes, (states[rows] * np.array([1.0, -1.0])).mean(axis=1))
+
+
 def test_start_from_code_starts_each_episode_where_its_code_comes_from():
     """start_from_code on a user-style task whose modes start apart: an episode coded from a window
     starts at that window's demonstration's first point; a prior-coded one at the first point of
-    the demonstration whose first window's mean code is nearest to its z. Off: a random
+    the demonstration whose address code (the mean code of 8 evenly spaced windows) is nearest. Off: a random
     demonstration's first point, whatever the code. A task without demonstration starts refuses."""
     from common.envs import custom_spec_from_demos
     from learner.data import suite
@@ -189,8 +203,15 @@ def test_start_from_code_starts_each_episode_where_its_code_comes_from():
     own = starts[arrays.window_trajectory(win)]
     assert np.allclose(pos, own, atol=1e-6)
     pos, win, eps, w = first_positions(EpisodeRules(start_from_code=True, prior_episodes=1.0))
-    codes = learner.nets.encoder(torch.from_numpy(arrays.window_features(arrays.window_offsets[:-1])))[0]
-    nearest = ((eps[:, None, :] - codes.detach().numpy()[None]) ** 2).sum(-1).argmin(1)
+    codes = []                                         # naive: each demo's 8 evenly spaced windows, averaged
+    for i in range(arrays.num_trajectories):
+        lo, hi = int(arrays.window_offsets[i]), int(arrays.window_offsets[i + 1]) - 1
+        idx = [round(lo + k * (hi - lo) / 7) for k in range(8)]
+        with torch.no_grad():
+            codes.append(learner.nets.encoder(torch.from_numpy(arrays.window_features(np.array(idx))))[0]
+                         .numpy().astype(np.float64).mean(0))
+    codes = np.stack(codes)
+    nearest = ((eps[:, None, :] - codes[None]) ** 2).sum(-1).argmin(1)
     assert np.allclose(pos, starts[nearest], atol=1e-5)
     pos, win, _, _ = first_positions(EpisodeRules())
     mismatched = ~np.all(np.isclose(pos, starts[arrays.window_trajectory(win)], atol=1e-6), axis=1)

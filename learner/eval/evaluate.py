@@ -45,7 +45,7 @@ from learner.eval import figures, scores
 from learner.eval.reference import ReferenceError, check_reference, heldout_self_precision, score_reference
 from common.demos import load_demos
 from learner.data.checkpoint import CheckpointError, load_latest
-from common.expert_arrays import ExpertArrays, build_expert_arrays, nearest_demonstration
+from common.expert_arrays import ExpertArrays, build_expert_arrays, demonstration_codes, nearest_demonstration
 from learner.data.task import Task, load_task
 from learner.algo.averaging import averaged_state
 from learner.algo.state import build_nets
@@ -695,11 +695,13 @@ def draw_codes(run: LoadedRun, n: int, *, from_demos: bool, rng: np.random.Gener
 
 def code_starts(run: LoadedRun, z: np.ndarray) -> np.ndarray:
     """``start_from_code``: for each code, the first point of the training demonstration whose
-    mean code (of its first window) is nearest, as the actors start prior-coded episodes."""
+    address code (:func:`demonstration_codes`) is nearest, as the actors start prior-coded episodes."""
     arrays = build_expert_arrays(run.task.train, window=run.cfg.window, history=run.task.spec.history)
-    with torch.no_grad():
-        mu, _ = run.nets.encoder(torch.from_numpy(arrays.window_features(arrays.window_offsets[:-1])))
-    nearest = nearest_demonstration(z, mu.numpy())
+    def encode_mean(features: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return run.nets.encoder(torch.from_numpy(features))[0].numpy()
+
+    nearest = nearest_demonstration(z, demonstration_codes(encode_mean, arrays))
     return np.stack([np.asarray(run.task.train.positions[i][0], dtype=np.float64) for i in nearest])
 
 
