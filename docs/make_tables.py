@@ -85,8 +85,16 @@ def runs_of(row: Row) -> list[dict]:
     return list(entry.values()) if isinstance(entry, dict) else list(entry)
 
 
-def summary(values: list[float], column: str, digits: int) -> str:
-    """mean ± sample sd [worst seed]; one value as it is. A non-finite seed is shown, never dropped."""
+def summary(values: list, column: str, digits: int) -> str:
+    """mean ± sample sd [worst seed]; one value as it is. A non-finite seed is shown, never dropped.
+    "–" where no seed has the metric (null: R-MSE of a model without an encoder); a metric that
+    some seeds have and others lack is an error."""
+    missing = [v is None for v in values]
+    if all(missing):
+        return "–"
+    if any(missing):
+        raise SystemExit(f"{column}: null on some seeds only ({values})")
+    values = [float(v) for v in values]
     fmt = f"{{:.{digits}f}}" if column in MSE_COLUMNS else "{:.2f}"
     if any(v != v or v in (float("inf"), float("-inf")) for v in values):
         return "diverged (" + ", ".join(fmt.format(v) for v in values) + ")"
@@ -110,7 +118,7 @@ def render(table: Table) -> str:
         runs = runs_of(row)
         cells = [row.label, str(len(runs))]
         for column in table.columns:
-            text = summary([float(r[FIELDS[column]]) for r in runs], column, table.digits)
+            text = summary([r.get(FIELDS[column]) for r in runs], column, table.digits)
             paper = paper_value(table.env, column)
             cells.append(text + (f" ({paper:.3f})" if paper is not None else ""))
         lines.append("| " + " | ".join(cells) + " |")

@@ -40,6 +40,17 @@ def test_summary_by_hand():
     assert mod.summary([0.25], "min_share", 3) == "0.25"
 
 
+def test_a_metric_no_seed_has_is_a_dash_and_a_partial_one_an_error():
+    mod = _tables()
+    assert mod.summary([None, None, None], "r_mse", 3) == "–"
+    try:
+        mod.summary([0.1, None, 0.2], "r_mse", 3)
+    except SystemExit as e:
+        assert "r_mse" in str(e)
+    else:
+        raise AssertionError("a metric null on one seed only was accepted")
+
+
 def test_a_diverged_seed_is_shown_not_dropped():
     mod = _tables()
     text = mod.summary([0.05, math.nan, 0.07], "s_mse", 3)
