@@ -59,8 +59,9 @@ TABLES = (
     Table("highway", "highway-styles", (
         Row("defaults (the lanes beside in the observation, `lane_features`), 700 iterations",
             "results_highway_lanes_2026-12-24.json", "lane_features, 700 iterations (3 seeds)"),
-        Row("before: the car ahead alone (`leader_features`), 700 iterations",
-            "results_highway_leader_2026-12-21.json", "leader_features, 700 iterations (3 seeds)"),
+        Row("BC, 100,000 steps", "results_highway_lanes_2026-12-24.json", "bc, 100,000 steps (3 seeds)"),
+        Row("cVAE-BC, 25,000 steps", "results_highway_lanes_2026-12-24.json", "cvae-bc, 25,000 steps (3 seeds)"),
+        Row("GAIL, 700 iterations", "results_highway_lanes_2026-12-24.json", "gail, 700 iterations (3 seeds)"),
     ), ("precision", "min_share", "crash", "s_mse", "r_mse")),
     Table("motion", "motion", (
         Row("defaults (one seed so far)", "results_motion_2026-12-20.json", "defaults (2026-12-20)"),
