@@ -132,7 +132,7 @@ class RolloutWorker:
         prior = win == PRIOR_WINDOW
         if prior.any():
             if self._demo_codes is None:
-                self._demo_codes = demonstration_codes(lambda f: self.model.encode(f)[0], x)
+                self._demo_codes = demonstration_codes(lambda i: self.model.encode(x.window_features(i))[0], x)
             traj = traj.copy()
             traj[prior] = nearest_demonstration(z[prior], self._demo_codes)
         return np.asarray(points[traj], dtype=np.float64)

@@ -103,12 +103,11 @@ def address_windows(arrays: ExpertArrays, per: int = ADDRESS_WINDOWS) -> np.ndar
 
 def demonstration_codes(encode_mean, arrays: ExpertArrays, per: int = ADDRESS_WINDOWS) -> np.ndarray:
     """(N, latent) float64: each demonstration's address code, the mean over
-    :func:`address_windows` of the encoder's mean code. ``encode_mean`` maps window features
-    (n, window_dim) to the encoder's means (n, latent). One window is a poor address where the
-    modes' first windows look alike (modes that start near each other); the whole path tells
-    them apart."""
+    :func:`address_windows` of the encoder's mean code. ``encode_mean`` maps window indices (n,)
+    to the encoder's means (n, latent). One window is a poor address where the modes' first
+    windows look alike (modes that start near each other); the whole path tells them apart."""
     idx = address_windows(arrays, per)
-    mu = np.asarray(encode_mean(arrays.window_features(idx.reshape(-1))), dtype=np.float64)
+    mu = np.asarray(encode_mean(idx.reshape(-1)), dtype=np.float64)
     return mu.reshape(idx.shape[0], idx.shape[1], -1).mean(axis=1)
 
 

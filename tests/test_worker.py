@@ -173,7 +173,7 @@ def test_address_windows_are_evenly_spaced_and_codes_average_them():
     arrays = ExpertArrays(states=states, actions=np.zeros((15, 1), np.float32),
                           step_offsets=np.array([0, 11, 15]), window_offsets=np.array([0, 10, 13]), window=2)
     assert address_windows(arrays, 4).tolist() == [[0, 3, 6, 9], [10, 11, 11, 12]]
-    first_state = lambda f: f[:, :2] * np.array([1.0, -1.0])      # a stand-in encoder: the window's first state
+    first_state = lambda i: arrays.window_features(i)[:, :2] * np.array([1.0, -1.0])   # stand-in: the window's first state
     codes = demonstration_codes(first_state, arrays, 4)
     rows = np.array([[0, 3, 6, 9], [11, 12, 12, 13]])              # window w of demo 1 starts at row 11 + (w - 10)
     assert np.allclose(codes, (states[rows] * np.array([1.0, -1.0])).mean(axis=1))

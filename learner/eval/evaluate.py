@@ -697,11 +697,8 @@ def code_starts(run: LoadedRun, z: np.ndarray) -> np.ndarray:
     """``start_from_code``: for each code, the first point of the training demonstration whose
     address code (:func:`demonstration_codes`) is nearest, as the actors start prior-coded episodes."""
     arrays = build_expert_arrays(run.task.train, window=run.cfg.window, history=run.task.spec.history)
-    def encode_mean(features: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return run.nets.encoder(torch.from_numpy(features))[0].numpy()
-
-    nearest = nearest_demonstration(z, demonstration_codes(encode_mean, arrays))
+    codes = demonstration_codes(lambda i: encode_windows(run.nets, arrays, i)[0], arrays)
+    nearest = nearest_demonstration(z, codes)
     return np.stack([np.asarray(run.task.train.positions[i][0], dtype=np.float64) for i in nearest])
 
 
