@@ -21,7 +21,7 @@ import numpy as np
 from common.envs import KinematicSpec
 from common.gaussian import reparameterize
 from common.numpy_policy import NumpyActorModel
-from common.trajectory import PRIOR_WINDOW, Rollout
+from common.trajectory import BETWEEN_WINDOW, PRIOR_WINDOW, Rollout
 from common.expert_arrays import ExpertArrays, demonstration_codes, nearest_demonstration
 
 
@@ -104,7 +104,7 @@ class RolloutWorker:
         eps = self.rng.standard_normal((k, self.latent_dim)).astype(np.float32)
         if self.prior_episodes > 0:     # no draw otherwise: the paper's model keeps its random stream
             win = np.where(self.rng.random(k) < self.prior_episodes, PRIOR_WINDOW, win)
-        if self.between_episodes > 0:   # a code between two demonstrations', carried as a prior code
+        if self.between_episodes > 0:   # a code between two demonstrations', carried as eps (z = eps)
             u = self.rng.random(k)
             between = (win != PRIOR_WINDOW) & (u < self.between_episodes / max(1e-12, 1.0 - self.prior_episodes))
             if between.any():
@@ -113,15 +113,16 @@ class RolloutWorker:
                 mu_b = self.model.encode(self.expert.window_features(b))[0]
                 alpha = self.rng.random((len(a), 1))
                 eps[between] = ((1.0 - alpha) * mu_a + alpha * mu_b).astype(np.float32)
-                win = np.where(between, PRIOR_WINDOW, win)
+                win = np.where(between, BETWEEN_WINDOW, win)
         self._win[mask], self._eps[mask] = win, eps
         self._z[mask] = self._codes(win, eps)
 
     def _codes(self, win: np.ndarray, eps: np.ndarray) -> np.ndarray:
-        """z of each episode: mu + sigma * eps through the encoder, or eps for prior-coded ones."""
+        """z of each episode: mu + sigma * eps through the encoder, or eps for prior- and
+        between-coded ones (a negative window)."""
         mu, logvar = self.model.encode(self.expert.window_features(np.maximum(win, 0)))
         z = reparameterize(mu, logvar, eps)
-        return np.where((win == PRIOR_WINDOW)[:, None], eps, z).astype(np.float32)
+        return np.where((win < 0)[:, None], eps, z).astype(np.float32)
 
     def _code_starts(self, win: np.ndarray, z: np.ndarray) -> np.ndarray:
         """``start_from_code``: an episode coded from a demonstration's window starts at that
@@ -129,7 +130,7 @@ class RolloutWorker:
         whose address code (:func:`demonstration_codes`, with the current weights) is nearest."""
         x, points = self.expert, self.spec.start_points
         traj = x.window_trajectory(np.maximum(win, 0))
-        prior = win == PRIOR_WINDOW
+        prior = win < 0     # prior- and between-coded: no window of their own
         if prior.any():
             if self._demo_codes is None:
                 self._demo_codes = demonstration_codes(lambda i: self.model.encode(x.window_features(i))[0], x)

@@ -228,6 +228,15 @@ class TrainConfig:
                                  "demonstrations, a ~ U(0, 1); the discriminator judges them as it judges "
                                  "prior-coded episodes (an idea for the behaviour between modes; 0 = off).",
                                  lo=0, hi=1, area="algorithm")
+    between_info_coef: float = _f(0.0, "Weight of the encoder's judgement in the reward of between-coded episodes: "
+                                  "each step of one earns between_info_coef * exp(-|z - mu(w)|^2 / (2 * "
+                                  "between_info_scale^2)) on top of the discriminator's reward, mu(w) the "
+                                  "encoder's mean code of the policy's own window ending there, so a code between "
+                                  "two modes' is asked for behaviour that the encoder places there (an idea for "
+                                  "the behaviour between modes; 0 = off).",
+                                  lo=0, hi=1e3, area="algorithm")
+    between_info_scale: float = _f(0.5, "Length scale, in latent units, of between_info_coef's kernel.",
+                                   lo=1e-3, hi=1e2, area="algorithm")
     start_from_code: bool = _f(False, "A user's .npz task: an episode coded from a demonstration's window starts at "
                                "that demonstration's first point, and a prior-coded one where the demonstration "
                                "whose code (the mean of 8 windows along it) is nearest starts (default: a random "
@@ -414,6 +423,9 @@ class TrainConfig:
         if self.prior_episodes + self.between_episodes > 1:
             raise ConfigError(f"prior_episodes={self.prior_episodes} + between_episodes={self.between_episodes} "
                               "is more than every episode")
+        if self.between_info_coef > 0 and self.between_episodes == 0:
+            raise ConfigError(f"between_info_coef={self.between_info_coef} rewards between-coded episodes, and "
+                              "between_episodes=0 makes none; set between_episodes > 0 or between_info_coef=0")
         parse_columns(self.encoder_hide)
         for key, owner in task_options(self.env).items():
             value, default = getattr(self, key), TrainConfig.__dataclass_fields__[key].default

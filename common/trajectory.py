@@ -10,6 +10,11 @@ import numpy as np
 PRIOR_WINDOW = -1
 """``window_idx`` of an episode whose code was drawn from the prior (``prior_episodes``): z = eps."""
 
+BETWEEN_WINDOW = -2
+"""``window_idx`` of an episode whose code lies between two demonstrations' (``between_episodes``):
+z = eps, as for a prior-coded one; the learner tells them apart only to reward them differently
+(``between_info_coef``)."""
+
 
 @dataclass(frozen=True)
 class Rollout:
@@ -18,7 +23,8 @@ class Rollout:
     ``dones[t, b]`` is true when env b's episode ended with step t; row t+1 then belongs to a new
     episode with a new z. Each step carries the (window index, epsilon) its episode's z came from,
     z = mu(window) + sigma(window) * epsilon, so the learner can recompute z with gradients; an
-    episode with window ``PRIOR_WINDOW`` had z = epsilon ~ N(0, I).
+    episode with window ``PRIOR_WINDOW`` had z = epsilon ~ N(0, I), one with ``BETWEEN_WINDOW``
+    z = epsilon, a point between two demonstrations' codes.
 
     ``truncated[t, b]`` marks an episode end to bootstrap through: a time limit (a Gymnasium
     ``truncated``), or any end with ``bootstrap_terminations``; by default never on the kinematic

@@ -72,7 +72,8 @@ the first one:
 9. ``unknown_actor``: ``actor`` outside ``[0, num_actors)``.
 10. ``bad_version``: ``version < 0`` or ``version > current_version``.
 11. ``bad_window``: a ``window_idx`` outside ``[0, num_windows)`` (``-1``, a prior-coded
-    episode, is valid when ``WireSpec.prior_codes``) or an episode length below 1.
+    episode, is valid when ``WireSpec.prior_codes``; ``-2``, a between-coded one, when
+    ``WireSpec.between_codes``) or an episode length below 1.
 """
 
 from __future__ import annotations
@@ -170,6 +171,9 @@ class WireSpec:
     prior_codes: bool = False
     """Whether ``window_idx`` may be ``PRIOR_WINDOW`` (-1): episodes coded from the prior
     (``prior_episodes`` > 0)."""
+    between_codes: bool = False
+    """Whether ``window_idx`` may be ``BETWEEN_WINDOW`` (-2): episodes coded between two
+    demonstrations (``between_episodes`` > 0)."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -427,10 +431,11 @@ def decode_rollout(buf: bytes, spec: WireSpec, *, current_version: int) -> Rollo
 
     # 11. bad_window
     w = out["window_idx"]
-    w_low = -1 if spec.prior_codes else 0
-    if w.size and (int(w.min()) < w_low or int(w.max()) >= spec.num_windows):
-        raise WireError("bad_window", f"window_idx spans [{int(w.min())}, {int(w.max())}], "
-                                      f"valid is [{w_low}, {spec.num_windows})")
+    marks = [m for m, ok in ((-2, spec.between_codes), (-1, spec.prior_codes)) if ok]
+    neg = w[w < 0]
+    if w.size and (int(w.max()) >= spec.num_windows or (neg.size and not np.isin(neg, marks).all())):
+        valid = ", ".join([*map(str, marks), f"[0, {spec.num_windows})"])
+        raise WireError("bad_window", f"window_idx spans [{int(w.min())}, {int(w.max())}], valid is {valid}")
     lens = out["episode_lengths"]
     if lens.size and int(lens.min()) < 1:
         raise WireError("bad_window", f"episode_lengths contains {int(lens.min())}, must be >= 1")

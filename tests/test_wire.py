@@ -417,8 +417,8 @@ def test_counter_with_decode_loop():
 
 
 def test_prior_coded_window_only_where_the_run_draws_from_the_prior():
-    """window_idx -1 (PRIOR_WINDOW) marks a prior-coded episode: valid only when the spec says
-    the run has them (prior_episodes > 0); -2 never."""
+    """window_idx -1 (PRIOR_WINDOW) marks a prior-coded episode, -2 (BETWEEN_WINDOW) a
+    between-coded one: each valid only when the spec says the run has them; -3 never."""
     from dataclasses import replace
 
     from common.trajectory import PRIOR_WINDOW
@@ -431,6 +431,15 @@ def test_prior_coded_window_only_where_the_run_draws_from_the_prior():
     w[0, 0] = -2
     with pytest.raises(WireError) as e:
         decode_rollout(pack(set_array(as_dict(), "window_idx", w)), with_prior, current_version=CURRENT)
+    assert e.value.reason == "bad_window"
+    with_between = replace(SPEC, between_codes=True)
+    assert decode_rollout(pack(set_array(as_dict(), "window_idx", w)), with_between,
+                          current_version=CURRENT).window_idx[0, 0] == -2
+    assert reason_of(msg, with_between) == "bad_window"          # -1 is not a between code
+    w[0, 0] = -3
+    with pytest.raises(WireError) as e:
+        decode_rollout(pack(set_array(as_dict(), "window_idx", w)), replace(with_prior, between_codes=True),
+                       current_version=CURRENT)
     assert e.value.reason == "bad_window"
     with pytest.raises(TypeError, match="prior_codes"):
         replace(SPEC, prior_codes=1)

@@ -138,9 +138,9 @@ def test_trajectory_weighting_draws_each_demonstration_alike():
 
 
 def test_between_episodes_code_episodes_between_two_demonstrations():
-    """between_episodes=p: that share of the episodes is carried as prior-coded (z = eps), with eps
-    a point between the mean codes of two expert windows; p = 0 changes nothing."""
-    from common.trajectory import PRIOR_WINDOW
+    """between_episodes=p: that share of the episodes is marked BETWEEN_WINDOW and carried as z =
+    eps, with eps a point between the mean codes of two expert windows; p = 0 changes nothing."""
+    from common.trajectory import BETWEEN_WINDOW
     learner, w0, arrays = _setup(num_envs=8)
     ref = w0.rollout(120)
     same = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
@@ -153,7 +153,8 @@ def test_between_episodes_code_episodes_between_two_demonstrations():
                       rules=EpisodeRules(between_episodes=1.0))
     w.set_weights(learner.actor_weights(), 3)
     r = w.rollout(200)
-    assert np.all(r.window_idx == PRIOR_WINDOW)
+    assert np.all(r.window_idx == BETWEEN_WINDOW)
+    assert np.allclose(w._z, w._eps)                  # z = eps, as for a prior code
     with torch.no_grad():
         mu = learner.nets.encoder(torch.from_numpy(arrays.window_features(np.arange(arrays.num_windows))))[0].numpy()
     lo, hi = mu.min(0) - 1e-5, mu.max(0) + 1e-5       # a convex combination of two means lies in their box

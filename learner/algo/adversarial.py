@@ -133,6 +133,7 @@ class RewardInputs:
     z: torch.Tensor                # the episode codes
     disc_z: torch.Tensor           # what the discriminator is conditioned on
     policy_windows: Callable[[], torch.Tensor]   # the policy's own windows (computed on demand)
+    between: torch.Tensor | None = None   # rows of between-coded episodes (BETWEEN_WINDOW); None when none
 
 
 def gail_reward(nets: Nets, x: RewardInputs) -> tuple[torch.Tensor, dict[str, float]]:
@@ -153,12 +154,42 @@ class InfoReward:
         return self.coef * info, {"reward/info_mean": float(info.mean())}
 
 
+class BetweenInfoReward:
+    """``between_info_coef`` * exp(-|z - mu(w)|^2 / (2 s^2)) at every step of a between-coded
+    episode (0 elsewhere), mu(w) the cVAE encoder's mean code of the policy's own window ending at
+    that step and s = ``between_info_scale``.
+
+    The discriminator has seen no expert behaviour at a code between two modes' and rewards the
+    nearest mode's, so between-coded episodes learned to switch. The encoder is a judge that does
+    see in between: on circle (seed 0) it placed circles of radii never demonstrated, 0.1 to 0.4,
+    on a smooth monotone path from the small circle's code to the large one's. A kernel keeps the
+    reward bounded and positive, as the GAIL reward is, so no episode gains by ending early."""
+
+    def __init__(self, cfg: TrainConfig) -> None:
+        self.coef, self.scale = cfg.between_info_coef, cfg.between_info_scale
+
+    def __call__(self, nets: Nets, x: RewardInputs) -> tuple[torch.Tensor, dict[str, float]]:
+        r = torch.zeros(x.z.shape[0], dtype=x.z.dtype)
+        if x.between is None:
+            return r, {}
+        mu = nets.encoder(x.policy_windows()[x.between])[0]
+        d2 = (x.z[x.between] - mu).pow(2).sum(-1)
+        r[x.between] = self.coef * torch.exp(-d2 / (2.0 * self.scale ** 2))
+        return r, {"reward/between_info_mean": float(r[x.between].mean()),
+                   "reward/between_code_distance": float(d2.sqrt().median())}
+
+
 REWARDS = {"gail": lambda cfg: gail_reward, "info": InfoReward}
 
 
 def make_reward(spec: ModelSpec, cfg: TrainConfig):
-    """The model's reward: its parts summed (parts with weight 0 left out), with their stats."""
+    """The model's reward: its parts summed (parts with weight 0 left out), with their stats; with
+    ``between_info_coef`` the encoder's judgement of between-coded episodes is one more part."""
     parts = [REWARDS[name](cfg) for name in spec.reward]
+    if cfg.between_info_coef > 0:
+        if spec.latent != "encoder":
+            raise ValueError(f"between_info_coef: model {spec.name!r} has no window encoder to judge with")
+        parts.append(BetweenInfoReward(cfg))
     parts = [p for p in parts if getattr(p, "coef", 1.0) > 0]
 
     def reward(nets: Nets, x: RewardInputs) -> tuple[torch.Tensor, dict[str, float]]:

@@ -11,7 +11,7 @@ import torch
 
 from common.envs import KinematicSpec
 from common.expert_arrays import ExpertArrays
-from common.trajectory import PRIOR_WINDOW, Rollout
+from common.trajectory import BETWEEN_WINDOW, Rollout
 from learner.algo.adversarial import policy_windows
 
 
@@ -27,7 +27,7 @@ class RolloutBatch:
     dones: torch.Tensor          # (T, B)
     windows: torch.Tensor        # (N, window_dim) expert window of each step's episode code
     eps: torch.Tensor            # (N, latent)
-    prior: torch.Tensor | None   # (N,) bool: rows of prior-coded episodes (z = eps); None when there are none
+    prior: torch.Tensor | None   # (N,) bool: rows of prior- and between-coded episodes (z = eps); None when none
     last_obs: torch.Tensor       # (B, obs_dim)
     truncated: torch.Tensor | None   # (T, B) bool: ends by a time limit; None when there are none
     final_obs: torch.Tensor | None   # (j, obs_dim) their final observations, in (t, b) order
@@ -36,6 +36,7 @@ class RolloutBatch:
     _obs_np: np.ndarray
     _eff_np: np.ndarray
     _dones_np: np.ndarray
+    between: torch.Tensor | None = None   # (N,) bool: rows of between-coded episodes; None when there are none
 
     @property
     def N(self) -> int:
@@ -57,7 +58,7 @@ class RolloutBatch:
         N = T * B
         eff_np = spec.effective_action(act_np.reshape(N, -1)).astype(np.float32)
         win = cat("window_idx").reshape(N)
-        prior = win == PRIOR_WINDOW
+        prior, between = win < 0, win == BETWEEN_WINDOW
         trunc_np = cat("truncated")
         final = None
         if trunc_np.any():   # each actor's rows are in its own (t, b) order: put them in the batch's
@@ -77,4 +78,5 @@ class RolloutBatch:
                    last_obs=torch.from_numpy(np.concatenate([r.last_obs for r in rollouts], axis=0)),
                    truncated=torch.from_numpy(trunc_np) if final is not None else None, final_obs=final,
                    episode_lengths=np.concatenate([r.episode_lengths for r in rollouts]), window=expert.window,
-                   _obs_np=obs_np, _eff_np=eff_np, _dones_np=dones_np)
+                   _obs_np=obs_np, _eff_np=eff_np, _dones_np=dones_np,
+                   between=torch.from_numpy(between) if between.any() else None)

@@ -239,7 +239,8 @@ def train_ray(cfg: TrainConfig, run_dir: str | Path, *, resume: bool = False, ad
         wire = WireSpec(obs_dim=spec.obs_dim, act_dim=spec.act_dim, latent_dim=cfg.latent_dim,
                         num_actors=cfg.actors, num_windows=s.expert.num_windows, max_horizon=cfg.horizon,
                         max_envs=cfg.envs_per_actor, max_bytes=expected_message_bytes(cfg, spec) * 2,
-                        prior_codes=cfg.prior_episodes > 0 or cfg.between_episodes > 0, **plausibility_bounds(cfg, spec))
+                        prior_codes=cfg.prior_episodes > 0, between_codes=cfg.between_episodes > 0,
+                        **plausibility_bounds(cfg, spec))
         stream = stack.enter_context(TrajectoryStream(
             wire=wire, bind_address=cfg.bind_address, curve=curve, hwm=4 * cfg.actors, host=_advertised_host(cfg),
             on_reject=lambda reason: tel.rejected.labels(reason=reason).inc()))
