@@ -230,9 +230,9 @@ class TrainConfig:
                                  lo=0, hi=1, area="algorithm")
     start_from_code: bool = _f(False, "A user's .npz task: an episode coded from a demonstration's window starts at "
                                "that demonstration's first point, and a prior-coded one where the demonstration "
-                               "whose code (the mean of 8 windows along it) is nearest starts (default: a random "
-                               "demonstration's first point, whatever the code; data whose modes start in different "
-                               "places needs this).",
+                               "whose code (the mean of 8 windows along it) is nearest starts (on by default for a .npz; "
+                               "off: a random demonstration's first point, whatever the code, which data whose modes "
+                               "start in different places cannot afford).",
                                area="algorithm")
     bootstrap_terminations: bool = _f(False, "Bootstrap through an environment's terminations as through its time "
                                       "limits: the learner adds gamma * V(final observation) instead of ending the "

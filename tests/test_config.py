@@ -392,6 +392,11 @@ def test_task_defaults_apply_to_keys_the_user_leaves_out(tmp_path):
     assert TrainConfig.load(env="traffic").corrective_coef == 0.0
     assert TrainConfig.load(env="circle").corrective_coef == 0.2
     assert TrainConfig.load(env="my_demos.npz").corrective_coef == 0.2
+    # a user's file starts each episode where its code's demonstration starts; no other task can
+    assert task_defaults("my_demos.npz") == {"start_from_code": True}
+    assert TrainConfig.load(env="my_demos.npz").start_from_code is True
+    assert TrainConfig.load(env="my_demos.npz", overrides=["start_from_code=false"]).start_from_code is False
+    assert TrainConfig.load(env="circle").start_from_code is False
     assert TrainConfig.load(None, ["env=traffic"]).corrective_coef == 0.0
     assert TrainConfig.load(env="traffic", overrides=["corrective_coef=0.2"]).corrective_coef == 0.2
     f = tmp_path / "t.toml"

@@ -87,8 +87,9 @@ def test_eval_scores_a_fresh_draw_of_the_generator_as_the_noise_floor(tmp_path, 
 
 
 def test_a_start_from_code_run_generates_and_evaluates_from_each_codes_start(tmp_path, capsys):
-    """With start_from_code, generate starts each code where the training demonstration with the
-    nearest mean code starts (not all at one point), and eval's precision samples do the same."""
+    """With start_from_code (a .npz's default), generate starts each code where the training
+    demonstration with the nearest mean code starts (not all at one point), and eval's precision
+    samples do the same."""
     from learner.eval.evaluate import code_starts, load_run
     from learner.tools.cli import main
     from tests.test_cli import TINY
@@ -96,11 +97,12 @@ def test_a_start_from_code_run_generates_and_evaluates_from_each_codes_start(tmp
     assert main(["demos", "--suite", "slow", "--per-mode", "4", "--out", str(data)]) == 0
     run = tmp_path / "run"
     assert main(["train", "--env", str(data), "--out", str(run), "--iterations", "2", *TINY,
-                 "--set", "start_from_code=true", "--set", "window=4"]) == 0
+                 "--set", "window=4"]) == 0
     capsys.readouterr()
     assert main(["generate", str(run), "--samples", "12", "--length", "20", "--out", str(tmp_path / "g")]) == 0
     info = json.loads(capsys.readouterr().out)
     loaded = load_run(run)
+    assert loaded.cfg.start_from_code is True
     z = np.asarray(info["z"])
     assert np.allclose(info["start"], code_starts(loaded, z))
     firsts = np.stack([p[0] for p in loaded.task.train.positions])
