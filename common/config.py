@@ -229,11 +229,11 @@ class TrainConfig:
                                  "prior-coded episodes (an idea for the behaviour between modes; 0 = off).",
                                  lo=0, hi=1, area="algorithm")
     between_info_coef: float = _f(0.0, "Weight of the encoder's judgement in the reward of between-coded episodes: "
-                                  "each step of one earns between_info_coef * exp(-|z - mu(w)|^2 / (2 * "
-                                  "between_info_scale^2)) on top of the discriminator's reward, mu(w) the "
-                                  "encoder's mean code of the policy's own window ending there, so a code between "
-                                  "two modes' is asked for behaviour that the encoder places there (an idea for "
-                                  "the behaviour between modes; 0 = off).",
+                                  "each step of one earns between_info_coef * exp(-|z - m|^2 / (2 * "
+                                  "between_info_scale^2)) on top of the discriminator's reward, m the mean of "
+                                  "the encoder's mean codes of the policy's own windows over the episode so far, "
+                                  "so a code between two modes' is asked for behaviour that the encoder places "
+                                  "there (an idea for the behaviour between modes; 0 = off).",
                                   lo=0, hi=1e3, area="algorithm")
     between_info_scale: float = _f(0.5, "Length scale, in latent units, of between_info_coef's kernel.",
                                    lo=1e-3, hi=1e2, area="algorithm")

@@ -11,7 +11,7 @@ from actors.worker import EpisodeRules, RolloutWorker
 from common.config import ConfigError, TrainConfig
 from common.expert_arrays import build_expert_arrays
 from common.trajectory import BETWEEN_WINDOW, PRIOR_WINDOW
-from learner.algo.adversarial import RewardInputs, gail_reward
+from learner.algo.adversarial import RewardInputs, gail_reward, running_episode_mean
 from learner.algo.batch import RolloutBatch
 from learner.data.task import generate_experts
 from learner.data.tasks.traffic import spec as traffic_spec
@@ -34,8 +34,9 @@ def _batch(coef: float, scale: float = 0.3):
 
 def test_between_rows_earn_the_encoder_kernel_on_top_of_the_discriminator_reward():
     """At each step of a between-coded episode the reward is the discriminator's plus coef *
-    exp(-|z - mu(window)|^2 / (2 s^2)), mu the encoder's mean of the policy's own window ending
-    there, computed here one row at a time; every other row earns the discriminator's alone."""
+    exp(-|z - m|^2 / (2 s^2)), m the mean of the encoder's means of the policy's own windows over
+    the episode's steps so far in the rollout, computed here one row at a time; every other row
+    earns the discriminator's alone."""
     coef, scale = 2.5, 0.3
     learner, b, r = _batch(coef, scale)
     win = r.window_idx.reshape(-1)
@@ -46,14 +47,20 @@ def test_between_rows_earn_the_encoder_kernel_on_top_of_the_discriminator_reward
     with torch.no_grad():
         z = learner.joint.latent.code(nets.encoder(b.windows), b.eps, b.prior)
         x = RewardInputs(obs=b.obs, actions=b.eff_actions, z=z, disc_z=learner.joint.latent.disc_code(z),
-                         policy_windows=lambda: b.policy_windows, between=b.between)
+                         policy_windows=lambda: b.policy_windows, between=b.between, dones=b.dones)
         got, stats = learner.reward(nets, x)
         disc, _ = gail_reward(nets, x)
         pw = b.policy_windows
         want = disc.clone()
+        B = b.B
         for i in np.flatnonzero(win == BETWEEN_WINDOW):
-            mu = nets.encoder(pw[i:i + 1])[0][0]
-            d2 = sum((float(z[i, k]) - float(mu[k])) ** 2 for k in range(z.shape[1]))
+            t, e = divmod(int(i), B)
+            first = t
+            while first > 0 and not r.dones[first - 1, e]:
+                first -= 1
+            mus = [nets.encoder(pw[s * B + e:s * B + e + 1])[0][0] for s in range(first, t + 1)]
+            m = [sum(float(u[k]) for u in mus) / len(mus) for k in range(z.shape[1])]
+            d2 = sum((float(z[i, k]) - m[k]) ** 2 for k in range(z.shape[1]))
             want[i] += coef * math.exp(-d2 / (2 * scale ** 2))
     torch.testing.assert_close(got, want)
     assert torch.allclose(z[b.between], b.eps[b.between])
@@ -76,7 +83,7 @@ def test_without_between_info_the_reward_is_the_discriminators_and_updates_run()
     with torch.no_grad():
         z = learner.joint.latent.code(learner.nets.encoder(b.windows), b.eps, b.prior)
         x = RewardInputs(obs=b.obs, actions=b.eff_actions, z=z, disc_z=learner.joint.latent.disc_code(z),
-                         policy_windows=lambda: b.policy_windows, between=b.between)
+                         policy_windows=lambda: b.policy_windows, between=b.between, dones=b.dones)
         torch.testing.assert_close(learner.reward(learner.nets, x)[0], gail_reward(learner.nets, x)[0])
     learner2, _, r = _batch(1.0)
     m = learner2.update([r])
@@ -87,3 +94,11 @@ def test_between_info_needs_between_episodes():
     with pytest.raises(ConfigError, match="between_episodes"):
         TrainConfig(between_info_coef=1.0)
     TrainConfig(between_info_coef=1.0, between_episodes=0.25)
+
+
+def test_running_episode_mean_restarts_after_each_done():
+    x = torch.tensor([[1.0, 10.0], [3.0, 20.0], [5.0, 30.0], [7.0, 40.0]]).unsqueeze(-1)    # (T=4, B=2, 1)
+    dones = torch.tensor([[False, False], [True, False], [False, True], [False, False]])
+    got = running_episode_mean(x, dones).squeeze(-1)
+    # env 0: episode [1, 3] then [5, 7]; env 1: [10, 20, 30] then [40]
+    assert got.tolist() == [[1.0, 10.0], [2.0, 15.0], [5.0, 20.0], [6.0, 40.0]]

@@ -134,6 +134,7 @@ class RewardInputs:
     disc_z: torch.Tensor           # what the discriminator is conditioned on
     policy_windows: Callable[[], torch.Tensor]   # the policy's own windows (computed on demand)
     between: torch.Tensor | None = None   # rows of between-coded episodes (BETWEEN_WINDOW); None when none
+    dones: torch.Tensor | None = None     # (T, B) episode ends, rows being t * B + b
 
 
 def gail_reward(nets: Nets, x: RewardInputs) -> tuple[torch.Tensor, dict[str, float]]:
@@ -154,15 +155,36 @@ class InfoReward:
         return self.coef * info, {"reward/info_mean": float(info.mean())}
 
 
+def running_episode_mean(x: torch.Tensor, dones: torch.Tensor) -> torch.Tensor:
+    """(T, B, d): at each step the mean of ``x`` over its episode's steps so far in this rollout
+    (an episode begins at row 0 or after a done; ``dones`` (T, B))."""
+    out = torch.empty_like(x)
+    total = torch.zeros_like(x[0])
+    count = torch.zeros(x.shape[1], 1, dtype=x.dtype)
+    for t in range(x.shape[0]):
+        if t:
+            fresh = dones[t - 1].unsqueeze(-1)
+            total = torch.where(fresh, torch.zeros_like(total), total)
+            count = torch.where(fresh, torch.zeros_like(count), count)
+        total = total + x[t]
+        count = count + 1
+        out[t] = total / count
+    return out
+
+
 class BetweenInfoReward:
-    """``between_info_coef`` * exp(-|z - mu(w)|^2 / (2 s^2)) at every step of a between-coded
-    episode (0 elsewhere), mu(w) the cVAE encoder's mean code of the policy's own window ending at
-    that step and s = ``between_info_scale``.
+    """``between_info_coef`` * exp(-|z - m_t|^2 / (2 s^2)) at every step t of a between-coded
+    episode (0 elsewhere), s = ``between_info_scale`` and m_t the mean, over the episode's steps
+    so far in this rollout, of the cVAE encoder's mean code of the policy's own window ending at
+    each step.
 
     The discriminator has seen no expert behaviour at a code between two modes' and rewards the
     nearest mode's, so between-coded episodes learned to switch. The encoder is a judge that does
-    see in between: on circle (seed 0) it placed circles of radii never demonstrated, 0.1 to 0.4,
-    on a smooth monotone path from the small circle's code to the large one's. A kernel keeps the
+    see in between: on circle (seed 0) the mean code of circles of radii never demonstrated, 0.1
+    to 0.4, moved on a smooth monotone path from the small circle's code to the large one's. One
+    window's code is not such a judge: along one circle it varies with the phase (sd 0.4-0.5 per
+    axis on circle), so no behaviour brings every window near one code, and a reward per window
+    left the slider switching (docs/interpolation_2026-12-21.md, 2026-12-25). A kernel keeps the
     reward bounded and positive, as the GAIL reward is, so no episode gains by ending early."""
 
     def __init__(self, cfg: TrainConfig) -> None:
@@ -172,8 +194,12 @@ class BetweenInfoReward:
         r = torch.zeros(x.z.shape[0], dtype=x.z.dtype)
         if x.between is None:
             return r, {}
-        mu = nets.encoder(x.policy_windows()[x.between])[0]
-        d2 = (x.z[x.between] - mu).pow(2).sum(-1)
+        if x.dones is None:
+            raise ValueError("BetweenInfoReward needs the rollout's dones to follow its episodes")
+        T, B = x.dones.shape
+        mu = nets.encoder(x.policy_windows())[0]
+        m = running_episode_mean(mu.view(T, B, -1), x.dones).reshape(T * B, -1)
+        d2 = (x.z[x.between] - m[x.between]).pow(2).sum(-1)
         r[x.between] = self.coef * torch.exp(-d2 / (2.0 * self.scale ** 2))
         return r, {"reward/between_info_mean": float(r[x.between].mean()),
                    "reward/between_code_distance": float(d2.sqrt().median())}

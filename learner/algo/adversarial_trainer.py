@@ -191,7 +191,7 @@ class AdversarialTrainer:
             dz = self.joint.latent.disc_code(z)
             rewards, r_stats = self.reward(self.state.nets, RewardInputs(
                 obs=b.obs, actions=b.eff_actions, z=z, disc_z=dz, policy_windows=lambda: b.policy_windows,
-                between=b.between))
+                between=b.between, dones=b.dones))
             rewards = rewards.view(b.T, b.B)
             values = self.state.nets.value(b.obs, z).view(b.T, b.B)
             last_values = self.state.nets.value(b.last_obs, z.view(b.T, b.B, -1)[-1])
