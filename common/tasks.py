@@ -152,10 +152,11 @@ REGISTRY: dict[str, TaskEntry] = {entry.name: entry for entry in (
               summary="a user's demonstration file: point trajectories in a box derived from the data",
               defaults=(("start_from_code", True),),
               why="A user's modes may start in different places, and a code rolled out from another mode's "
-                  "start runs off the path: on the suite's slow family (a parabola, a wave and a hook that "
-                  "start apart) precision was 0.39 without start_from_code and 0.86 with it (3 seeds, 1,000 "
-                  "iterations); where every mode starts at one point it changes nothing beyond noise (petals, "
-                  "2 seeds; docs/users_data_2026-12-18.md)."),
+                  "start runs off the path. On the suite's slow family (a parabola, a wave and a hook that "
+                  "start apart) precision was 0.53 without start_from_code (seed 0) and 0.925 +- 0.005 with "
+                  "it (3 seeds, 3,000 iterations; 0.39 against 0.86 at 1,000); where every mode starts at "
+                  "one point it changed nothing beyond a draw's noise (petals, 2 seeds; "
+                  "docs/users_data_2026-12-18.md)."),
 )}
 
 TASK_NAMES: tuple[str, ...] = tuple(REGISTRY)
