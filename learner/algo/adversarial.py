@@ -157,13 +157,14 @@ class InfoReward:
 
 def running_episode_mean(x: torch.Tensor, dones: torch.Tensor) -> torch.Tensor:
     """(T, B, d): at each step the mean of ``x`` over its episode's steps so far in this rollout
-    (an episode begins at row 0 or after a done; ``dones`` (T, B))."""
+    (episodes as :func:`episode_starts` finds them; ``dones`` (T, B))."""
+    starts = torch.from_numpy(episode_starts(dones.numpy()))
     out = torch.empty_like(x)
     total = torch.zeros_like(x[0])
     count = torch.zeros(x.shape[1], 1, dtype=x.dtype)
     for t in range(x.shape[0]):
         if t:
-            fresh = dones[t - 1].unsqueeze(-1)
+            fresh = (starts[t] == t).unsqueeze(-1)
             total = torch.where(fresh, torch.zeros_like(total), total)
             count = torch.where(fresh, torch.zeros_like(count), count)
         total = total + x[t]
@@ -182,8 +183,8 @@ class BetweenInfoReward:
     nearest mode's, so between-coded episodes learned to switch. The encoder is a judge that does
     see in between: on circle (seed 0) the mean code of circles of radii never demonstrated, 0.1
     to 0.4, moved on a smooth monotone path from the small circle's code to the large one's. One
-    window's code is not such a judge: along one circle it varies with the phase (sd 0.4-0.5 per
-    axis on circle), so no behaviour brings every window near one code, and a reward per window
+    window's code is not such a judge: along one circle it varies with the phase (sd 0.37-0.54
+    per axis on circle), so no behaviour brings every window near one code, and a reward per window
     left the slider switching (docs/interpolation_2026-12-21.md, 2026-12-25). A kernel keeps the
     reward bounded and positive, as the GAIL reward is, so no episode gains by ending early."""
 
@@ -228,14 +229,22 @@ def make_reward(spec: ModelSpec, cfg: TrainConfig):
     return reward
 
 
+def episode_starts(dones: np.ndarray) -> np.ndarray:
+    """(T, B) int64: the row at which each step's episode began in this rollout (row 0, or the
+    row after a done)."""
+    T, B = dones.shape
+    start = np.zeros((T, B), dtype=np.int64)
+    for t in range(1, T):
+        start[t] = np.where(dones[t - 1], t, start[t - 1])
+    return start
+
+
 def policy_windows(obs: np.ndarray, actions: np.ndarray, dones: np.ndarray, window: int) -> np.ndarray:
     """The window ending at each rollout step: (T*B, window*(obs_dim+act_dim)), steps in time
     order, each [s, a] (the expert windows' layout). Steps before the episode's first step in
     this rollout repeat that first step (an episode begins at row 0 or after a done)."""
     T, B = dones.shape
-    start = np.zeros((T, B), dtype=np.int64)
-    for t in range(1, T):
-        start[t] = np.where(dones[t - 1], t, start[t - 1])
+    start = episode_starts(dones)
     t_idx = np.arange(T)[:, None, None] - (window - 1 - np.arange(window))[None, None, :]   # (T, 1, w)
     t_idx = np.maximum(t_idx, start[:, :, None])                                          # (T, B, w)
     b_idx = np.broadcast_to(np.arange(B)[None, :, None], t_idx.shape)
