@@ -30,6 +30,7 @@ class EpisodeRules:
     """How a worker codes and starts its episodes (the config's episode keys, validated once)."""
     prior_episodes: float = 0.0
     between_episodes: float = 0.0
+    between_ends: str = "windows"
     window_weighting: str = "windows"
     bootstrap_terminations: bool = False
     start_from_code: bool = False
@@ -39,13 +40,15 @@ class EpisodeRules:
             raise ValueError(f"prior_episodes={self.prior_episodes} must lie in [0, 1]")
         if not 0.0 <= self.between_episodes <= 1.0 - self.prior_episodes:
             raise ValueError(f"between_episodes={self.between_episodes} must lie in [0, 1 - prior_episodes]")
+        if self.between_ends not in ("windows", "demonstrations"):
+            raise ValueError(f"between_ends={self.between_ends!r}: expected 'windows' or 'demonstrations'")
         if self.window_weighting not in ("windows", "trajectories"):
             raise ValueError(f"window_weighting={self.window_weighting!r}: expected 'windows' or 'trajectories'")
 
     @classmethod
     def from_config(cls, cfg) -> "EpisodeRules":
         return cls(prior_episodes=cfg.prior_episodes, between_episodes=cfg.between_episodes,
-                   window_weighting=cfg.window_weighting, bootstrap_terminations=cfg.bootstrap_terminations,
+                   between_ends=cfg.between_ends, window_weighting=cfg.window_weighting, bootstrap_terminations=cfg.bootstrap_terminations,
                    start_from_code=cfg.start_from_code)
 
 
@@ -108,10 +111,16 @@ class RolloutWorker:
             u = self.rng.random(k)
             between = (win != PRIOR_WINDOW) & (u < self.between_episodes / max(1e-12, 1.0 - self.prior_episodes))
             if between.any():
-                a, b = self._windows(int(between.sum())), self._windows(int(between.sum()))
-                mu_a = self.model.encode(self.expert.window_features(a))[0]
-                mu_b = self.model.encode(self.expert.window_features(b))[0]
-                alpha = self.rng.random((len(a), 1))
+                n = int(between.sum())
+                if self.rules.between_ends == "demonstrations":
+                    codes = self._demonstration_codes()
+                    a, b = self.rng.integers(0, len(codes), size=n), self.rng.integers(0, len(codes), size=n)
+                    mu_a, mu_b = codes[a], codes[b]
+                else:
+                    a, b = self._windows(n), self._windows(n)
+                    mu_a = self.model.encode(self.expert.window_features(a))[0]
+                    mu_b = self.model.encode(self.expert.window_features(b))[0]
+                alpha = self.rng.random((n, 1))
                 eps[between] = ((1.0 - alpha) * mu_a + alpha * mu_b).astype(np.float32)
                 win = np.where(between, BETWEEN_WINDOW, win)
         self._win[mask], self._eps[mask] = win, eps
@@ -124,6 +133,13 @@ class RolloutWorker:
         z = reparameterize(mu, logvar, eps)
         return np.where((win < 0)[:, None], eps, z).astype(np.float32)
 
+    def _demonstration_codes(self) -> np.ndarray:
+        """Each demonstration's address code with the current weights (computed once per version)."""
+        if self._demo_codes is None:
+            x = self.expert
+            self._demo_codes = demonstration_codes(lambda i: self.model.encode(x.window_features(i))[0], x)
+        return self._demo_codes
+
     def _code_starts(self, win: np.ndarray, z: np.ndarray) -> np.ndarray:
         """``start_from_code``: an episode coded from a demonstration's window starts at that
         demonstration's first point; a prior-coded one at the first point of the demonstration
@@ -132,10 +148,8 @@ class RolloutWorker:
         traj = x.window_trajectory(np.maximum(win, 0))
         prior = win < 0     # prior- and between-coded: no window of their own
         if prior.any():
-            if self._demo_codes is None:
-                self._demo_codes = demonstration_codes(lambda i: self.model.encode(x.window_features(i))[0], x)
             traj = traj.copy()
-            traj[prior] = nearest_demonstration(z[prior], self._demo_codes)
+            traj[prior] = nearest_demonstration(z[prior], self._demonstration_codes())
         return np.asarray(points[traj], dtype=np.float64)
 
     def _start(self, mask: np.ndarray | None) -> np.ndarray:

@@ -228,6 +228,12 @@ class TrainConfig:
                                  "demonstrations, a ~ U(0, 1); the discriminator judges them as it judges "
                                  "prior-coded episodes (an idea for the behaviour between modes; 0 = off).",
                                  lo=0, hi=1, area="algorithm")
+    between_ends: str = _f("windows", "What a between-coded episode's code (between_episodes) lies between: the mean "
+                           "codes of two random expert 'windows' (one window's code varies along its "
+                           "demonstration, so these spread over each mode's whole region), or the address codes "
+                           "of two random 'demonstrations' (the mean code of 8 windows spread over each, tight "
+                           "around each mode's centre, where a slider between modes runs).",
+                           choices=("windows", "demonstrations"), area="algorithm")
     between_info_coef: float = _f(0.0, "Weight of the encoder's judgement in the reward of between-coded episodes: "
                                   "each step of one earns between_info_coef * exp(-|z - m|^2 / (2 * "
                                   "between_info_scale^2)) on top of the discriminator's reward, m the mean of "

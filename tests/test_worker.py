@@ -166,6 +166,41 @@ def test_between_episodes_code_episodes_between_two_demonstrations():
                       rules=EpisodeRules(prior_episodes=0.5, between_episodes=0.6))
 
 
+def _segment_residual(e: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """For each point of e (n, d), its distance to the nearest segment between two rows of ends
+    (m, d), by brute force over every pair."""
+    a, b = ends[:, None, None, :], ends[None, :, None, :]             # (m, 1, 1, d), (1, m, 1, d)
+    d = b - a
+    t = np.clip(((e[None, None] - a) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0, 1)
+    return np.linalg.norm(e[None, None] - (a + t[..., None] * d), axis=-1).min(axis=(0, 1))
+
+
+def test_between_ends_demonstrations_codes_lie_between_two_address_codes():
+    """between_ends='demonstrations': every between-coded episode's z lies on the segment between
+    two demonstrations' address codes (demonstration_codes with the worker's weights); with
+    'windows' (the default) the codes are blends of single windows' and almost none lies there."""
+    from common.expert_arrays import demonstration_codes
+    from common.trajectory import BETWEEN_WINDOW
+    learner, _, arrays = _setup(num_envs=8)
+    with torch.no_grad():
+        codes = demonstration_codes(lambda i: learner.nets.encoder(
+            torch.from_numpy(arrays.window_features(i)))[0].numpy(), arrays)
+    resid = {}
+    for ends in ("windows", "demonstrations"):
+        w = RolloutWorker(spec=traffic_spec(), expert=arrays, num_envs=8, latent_dim=2, actor_index=5, seed=0,
+                          rules=EpisodeRules(between_episodes=1.0, between_ends=ends))
+        w.set_weights(learner.actor_weights(), 3)
+        r = w.rollout(200)
+        assert np.all(r.window_idx == BETWEEN_WINDOW)
+        e = np.unique(r.eps.reshape(-1, 2), axis=0)
+        assert len(e) > 8                                  # several episodes, each its own blend
+        resid[ends] = _segment_residual(e.astype(np.float64), codes)
+    assert resid["demonstrations"].max() < 1e-5, resid["demonstrations"].max()
+    assert np.mean(resid["windows"] > 1e-4) > 0.5, resid["windows"]
+    with pytest.raises(ValueError, match="between_ends"):
+        EpisodeRules(between_episodes=0.5, between_ends="modes")
+
+
 def test_address_windows_are_evenly_spaced_and_codes_average_them():
     """A demonstration's address: per windows from its first to its last, by hand on two ragged
     demonstrations (10 and 3 windows), and the code the mean of the encoder's means over them."""
