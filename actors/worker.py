@@ -48,8 +48,8 @@ class EpisodeRules:
     @classmethod
     def from_config(cls, cfg) -> "EpisodeRules":
         return cls(prior_episodes=cfg.prior_episodes, between_episodes=cfg.between_episodes,
-                   between_ends=cfg.between_ends, window_weighting=cfg.window_weighting, bootstrap_terminations=cfg.bootstrap_terminations,
-                   start_from_code=cfg.start_from_code)
+                   between_ends=cfg.between_ends, window_weighting=cfg.window_weighting,
+                   bootstrap_terminations=cfg.bootstrap_terminations, start_from_code=cfg.start_from_code)
 
 
 class RolloutWorker:
