@@ -3,7 +3,8 @@ policy and returns :class:`common.trajectory.Rollout` records.
 
 The worker runs the small MLPs in numpy from published weights (no torch needed to act). Each
 episode gets one z for its whole length: the worker draws an expert window index and
-epsilon ~ N(0, I), and sets z = mu(window) + sigma(window) * epsilon with its copy of the encoder.
+epsilon ~ N(0, I), and sets z = mu(window) + sigma(window) * epsilon with its copy of the encoder
+(under ``episode_code = "demonstration"``, mu and sigma of the window's whole demonstration).
 Episodes continue across calls to :meth:`RolloutWorker.rollout`, as in standard PPO.
 
 The environment comes from the task's spec (``spec.make_vec_env``): the kinematic point world or
@@ -22,7 +23,7 @@ from common.envs import KinematicSpec
 from common.gaussian import reparameterize
 from common.numpy_policy import NumpyActorModel
 from common.trajectory import BETWEEN_WINDOW, PRIOR_WINDOW, Rollout
-from common.expert_arrays import ExpertArrays, demonstration_codes, nearest_demonstration
+from common.expert_arrays import CODE_WINDOWS, ExpertArrays, code_features, demonstration_codes, nearest_demonstration
 
 
 @dataclass(frozen=True)
@@ -34,6 +35,7 @@ class EpisodeRules:
     window_weighting: str = "windows"
     bootstrap_terminations: bool = False
     start_from_code: bool = False
+    episode_code: str = "window"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.prior_episodes <= 1.0:
@@ -44,12 +46,15 @@ class EpisodeRules:
             raise ValueError(f"between_ends={self.between_ends!r}: expected 'windows' or 'demonstrations'")
         if self.window_weighting not in ("windows", "trajectories"):
             raise ValueError(f"window_weighting={self.window_weighting!r}: expected 'windows' or 'trajectories'")
+        if self.episode_code not in CODE_WINDOWS:
+            raise ValueError(f"episode_code={self.episode_code!r}: expected one of {sorted(CODE_WINDOWS)}")
 
     @classmethod
     def from_config(cls, cfg) -> "EpisodeRules":
         return cls(prior_episodes=cfg.prior_episodes, between_episodes=cfg.between_episodes,
                    between_ends=cfg.between_ends, window_weighting=cfg.window_weighting,
-                   bootstrap_terminations=cfg.bootstrap_terminations, start_from_code=cfg.start_from_code)
+                   bootstrap_terminations=cfg.bootstrap_terminations, start_from_code=cfg.start_from_code,
+                   episode_code=cfg.episode_code)
 
 
 class RolloutWorker:
@@ -63,6 +68,7 @@ class RolloutWorker:
         self.by_trajectory = rules.window_weighting == "trajectories"
         self.bootstrap_all = bool(rules.bootstrap_terminations)
         self.spec, self.expert = spec, expert
+        self.code_per = CODE_WINDOWS[rules.episode_code]
         if rules.start_from_code:
             points = getattr(spec, "start_points", None)
             if points is None or len(points) != expert.num_trajectories:
@@ -118,8 +124,8 @@ class RolloutWorker:
                     mu_a, mu_b = codes[a], codes[b]
                 else:
                     a, b = self._windows(n), self._windows(n)
-                    mu_a = self.model.encode(self.expert.window_features(a))[0]
-                    mu_b = self.model.encode(self.expert.window_features(b))[0]
+                    mu_a = self.model.encode(self._code_features(a))[0]
+                    mu_b = self.model.encode(self._code_features(b))[0]
                 alpha = self.rng.random((n, 1))
                 eps[between] = ((1.0 - alpha) * mu_a + alpha * mu_b).astype(np.float32)
                 win = np.where(between, BETWEEN_WINDOW, win)
@@ -129,9 +135,14 @@ class RolloutWorker:
     def _codes(self, win: np.ndarray, eps: np.ndarray) -> np.ndarray:
         """z of each episode: mu + sigma * eps through the encoder, or eps for prior- and
         between-coded ones (a negative window)."""
-        mu, logvar = self.model.encode(self.expert.window_features(np.maximum(win, 0)))
+        mu, logvar = self.model.encode(self._code_features(np.maximum(win, 0)))
         z = reparameterize(mu, logvar, eps)
         return np.where((win < 0)[:, None], eps, z).astype(np.float32)
+
+    def _code_features(self, win: np.ndarray) -> np.ndarray:
+        """The encoder's input for the code of each window: the window, or its demonstration's
+        set of windows (``episode_code = "demonstration"``)."""
+        return code_features(self.expert, win, self.code_per)
 
     def _demonstration_codes(self) -> np.ndarray:
         """Each demonstration's address code with the current weights (computed once per version)."""

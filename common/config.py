@@ -260,6 +260,14 @@ class TrainConfig:
                                "length of its demonstrations) or 'trajectories' (a demonstration uniformly, then a "
                                "window in it: each demonstration counts once).", choices=("windows", "trajectories"),
                                area="algorithm")
+    episode_code: str = _f("window", "What one code stands for, in the episodes' codes, the cVAE, MMD and corrective "
+                           "terms, the discriminator's expert codes and evaluation's posterior codes: one expert "
+                           "'window' (z ~ q(z | window), the paper's), or a whole 'demonstration' (q's mean and "
+                           "log-variance averaged over 8 windows spread along it). One window's code mostly says "
+                           "where along its demonstration it lies, so the policy learns each mode's average "
+                           "scale and speed; a demonstration's code says which demonstration it is (an idea for "
+                           "the differences within a mode; the contrastive term still reads single windows).",
+                           choices=("window", "demonstration"), area="algorithm")
     encoder_constants: str = _f("keep", "What the encoder does with observation columns that are constant within every "
                                 "demonstration but differ between them (episode context the policy observes at every "
                                 "step, such as a goal drawn at reset): 'keep' them in its windows, or 'hide' them (each "

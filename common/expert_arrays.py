@@ -101,6 +101,30 @@ def address_windows(arrays: ExpertArrays, per: int = ADDRESS_WINDOWS) -> np.ndar
     return np.rint(first[:, None] + frac * (last - first)[:, None]).astype(np.int64)
 
 
+CODE_WINDOWS = {"window": 1, "demonstration": ADDRESS_WINDOWS}
+"""Windows whose posteriors make one code, by ``episode_code``."""
+
+
+def code_windows(arrays: ExpertArrays, idx: np.ndarray, per: int) -> np.ndarray:
+    """(n, per) int64: the windows whose posteriors make the code of each window ``idx``: the
+    window itself (``per`` = 1), or its demonstration's :func:`address_windows`."""
+    idx = arrays.checked_window_index(idx)
+    if per == 1:
+        return idx[:, None]
+    return address_windows(arrays, per)[arrays.window_trajectory(idx)]
+
+
+def code_features(arrays: ExpertArrays, idx: np.ndarray, per: int, features=None) -> np.ndarray:
+    """The encoder's input for the code of each window ``idx``: its features (n, window_dim)
+    when ``per`` = 1, else those of its :func:`code_windows` (n, per, window_dim). ``features``
+    maps window indices to their features (the arrays' own method by default)."""
+    features = features or arrays.window_features
+    if per == 1:
+        return features(idx)
+    sets = code_windows(arrays, idx, per)
+    return features(sets.reshape(-1)).reshape(len(sets), per, arrays.window_dim)
+
+
 def demonstration_codes(encode_mean, arrays: ExpertArrays, per: int = ADDRESS_WINDOWS) -> np.ndarray:
     """(N, latent) float64: each demonstration's address code, the mean over
     :func:`address_windows` of the encoder's mean code. ``encode_mean`` maps window indices (n,)

@@ -26,6 +26,14 @@ def reparameterize(mu, logvar, eps):
     return mu + _exp(0.5 * logvar) * eps
 
 
+def pool_posteriors(mu, logvar):
+    """The posterior of a set of windows from theirs, ``mu`` and ``logvar`` (n, k, d): the mean
+    of their means and the mean of their log-variances (n, d) (``episode_code =
+    "demonstration"``). The mean of the means drops what varies along one demonstration (where a
+    window lies on it) and keeps what its windows share; the noise keeps one window's scale."""
+    return mu.mean(1), logvar.mean(1)
+
+
 def gaussian_kl_standard(mu, logvar):
     """KL(N(mu, diag(exp(logvar))) || N(0, I)) per row, summed over the last dimension."""
     return 0.5 * (mu ** 2 + _exp(logvar) - 1.0 - logvar).sum(-1)

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from common.gaussian import clamp_logvar
+from common.gaussian import clamp_logvar, pool_posteriors
 
 
 def _layers(weights: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -47,6 +47,12 @@ class NumpyActorModel:
         self.enc_mask = None if mask is None or np.all(mask == 1.0) else np.asarray(mask, dtype=np.float32)
 
     def encode(self, windows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(mu, logvar) of each window (n, window_dim), or the pooled posterior of each set of
+        windows (n, k, window_dim), as the learner's encoder gives them."""
+        if windows.ndim == 3:
+            n, k = windows.shape[:2]
+            mu, logvar = self.encode(windows.reshape(n * k, -1))
+            return pool_posteriors(mu.reshape(n, k, -1), logvar.reshape(n, k, -1))
         n = windows.shape[0]
         if "latent.prior" in self.w:     # z comes from N(0, I): mu = 0, logvar = 0
             z = np.zeros((n, self.latent_dim), dtype=np.float32)

@@ -26,6 +26,7 @@ from typing import Callable, Sequence
 
 import torch
 
+from common.gaussian import pool_posteriors
 from common.trajectory import Rollout
 from learner.algo import losses
 from learner.algo.adam import adam_step, clear_grads
@@ -183,7 +184,7 @@ class AdversarialTrainer:
     def update(self, rollouts: Sequence[Rollout]) -> dict[str, float]:
         t0 = time.perf_counter()
         # 1. stack; recompute z from (window, epsilon) -------------------------------------------
-        b = RolloutBatch.stack(rollouts, self.state.spec, self.state.expert)
+        b = RolloutBatch.stack(rollouts, self.state.spec, self.state.expert, self.state.sampler.code_per)
         # 2. rewards from the current discriminator, values, GAE ---------------------------------
         with torch.no_grad():
             enc = self.state.nets.encoder(b.windows) if self.joint.latent.encodes_windows else None
@@ -245,7 +246,7 @@ class AdversarialTrainer:
         total = sum(len(mb) for mb in mbs)
         es, ea, ewin = self.state.sampler.expert_steps(total)
         with torch.no_grad():
-            ez = self.joint.latent.expert_disc_code(nets, lambda: self.state.windows(ewin), total, cfg.latent_dim,
+            ez = self.joint.latent.expert_disc_code(nets, lambda: self.state.code_windows(ewin), total, cfg.latent_dim,
                                                     self.state.gen)
         noise = torch.randn((2, total, cfg.vail_dim), generator=self.state.gen)
         mix = torch.rand((total, 1), generator=self.state.gen) if cfg.disc_grad_penalty > 0 else None
@@ -300,12 +301,18 @@ class AdversarialTrainer:
 
 
 def _batched(net, inputs: dict[str, torch.Tensor]) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
-    """One pass of a (mean, log-variance) network over named input groups, split back by name."""
+    """One pass of a (mean, log-variance) network over named input groups, split back by name; a
+    group of window sets (n, k, window_dim) gets each set's pooled posterior."""
     if not inputs:
         return {}
-    mu, logvar = net(torch.cat(list(inputs.values())))
-    sizes = [len(v) for v in inputs.values()]
-    return {n: (m, lv) for n, m, lv in zip(inputs, mu.split(sizes), logvar.split(sizes))}
+    mu, logvar = net(torch.cat([v.reshape(-1, v.shape[-1]) for v in inputs.values()]))
+    sizes = [v.shape[:-1].numel() for v in inputs.values()]
+    out = {}
+    for (name, v), m, lv in zip(inputs.items(), mu.split(sizes), logvar.split(sizes)):
+        if v.dim() == 3:
+            m, lv = pool_posteriors(m.view(*v.shape[:2], -1), lv.view(*v.shape[:2], -1))
+        out[name] = (m, lv)
+    return out
 
 
 def _batched_policy_means(nets: Nets, rows: dict[str, tuple[torch.Tensor, torch.Tensor]]) -> dict[str, torch.Tensor]:

@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from common.envs import KinematicSpec
-from common.expert_arrays import ExpertArrays
+from common.expert_arrays import ExpertArrays, code_features
 from common.trajectory import BETWEEN_WINDOW, Rollout
 from learner.algo.adversarial import policy_windows
 
@@ -25,7 +25,7 @@ class RolloutBatch:
     eff_actions: torch.Tensor    # (N, act_dim), as the environment applied them
     logp_old: torch.Tensor       # (N,) behaviour policy's log-probabilities
     dones: torch.Tensor          # (T, B)
-    windows: torch.Tensor        # (N, window_dim) expert window of each step's episode code
+    windows: torch.Tensor        # (N, window_dim) expert window of each step's episode code, or its set
     eps: torch.Tensor            # (N, latent)
     prior: torch.Tensor | None   # (N,) bool: rows of prior- and between-coded episodes (z = eps); None when none
     last_obs: torch.Tensor       # (B, obs_dim)
@@ -50,7 +50,10 @@ class RolloutBatch:
                                                self.window))
 
     @classmethod
-    def stack(cls, rollouts: Sequence[Rollout], spec: KinematicSpec, expert: ExpertArrays) -> "RolloutBatch":
+    def stack(cls, rollouts: Sequence[Rollout], spec: KinematicSpec, expert: ExpertArrays, code_per: int = 1
+              ) -> "RolloutBatch":
+        """``code_per`` windows make one code (see :data:`common.expert_arrays.CODE_WINDOWS`):
+        with more than 1, ``windows`` holds each row's set of them, (N, code_per, window_dim)."""
         rollouts = sorted(rollouts, key=lambda r: r.actor)
         cat = lambda name: np.concatenate([getattr(r, name) for r in rollouts], axis=1)  # noqa: E731
         obs_np, act_np, dones_np = cat("obs"), cat("actions"), cat("dones")
@@ -72,7 +75,7 @@ class RolloutBatch:
         return cls(T=T, B=B, obs=torch.from_numpy(obs_np.reshape(N, -1)),
                    actions=torch.from_numpy(act_np.reshape(N, -1)), eff_actions=torch.from_numpy(eff_np),
                    logp_old=torch.from_numpy(cat("logp").reshape(N)), dones=torch.from_numpy(dones_np),
-                   windows=torch.from_numpy(expert.window_features(np.maximum(win, 0))),
+                   windows=torch.from_numpy(code_features(expert, np.maximum(win, 0), code_per)),
                    eps=torch.from_numpy(cat("eps").reshape(N, -1)),
                    prior=torch.from_numpy(prior) if prior.any() else None,
                    last_obs=torch.from_numpy(np.concatenate([r.last_obs for r in rollouts], axis=0)),
@@ -80,3 +83,4 @@ class RolloutBatch:
                    episode_lengths=np.concatenate([r.episode_lengths for r in rollouts]), window=expert.window,
                    _obs_np=obs_np, _eff_np=eff_np, _dones_np=dones_np,
                    between=torch.from_numpy(between) if between.any() else None)
+

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.gaussian import clamp_logvar, gaussian_kl_standard, reparameterize
+from common.gaussian import clamp_logvar, gaussian_kl_standard, pool_posteriors, reparameterize
 from common.models import ModelSpec
 from learner.algo.losses import gaussian_log_prob
 
@@ -250,6 +250,12 @@ class Encoder(nn.Module):
         self.hides = not bool(self.obs_mask.all())
 
     def forward(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mu, logvar) of each window (n, window_dim), or of each set of windows (n, k,
+        window_dim): the pooled posterior of its k windows (:func:`pool_posteriors`)."""
+        if windows.dim() == 3:
+            n, k = windows.shape[:2]
+            mu, logvar = self.forward(windows.reshape(n * k, -1))
+            return pool_posteriors(mu.view(n, k, -1), logvar.view(n, k, -1))
         d = self.dims
         w = windows.view(windows.shape[0], d.window, d.obs_dim + d.act_dim)
         obs = self.obs_norm(w[..., : d.obs_dim])
@@ -293,10 +299,11 @@ class Nets(nn.Module):
 
     def __init__(self, dims: Dims, *, obs_mean, obs_std, act_mean, act_std, log_std_init: float,
                  log_std_min: float, policy_components: int = 1, policy_pick: str = "sample", disc_kind: str, vail_dim: int, model: ModelSpec,
-                 gru_hidden: int = 128, encoder_hidden_columns: tuple[int, ...] = ()) -> None:
+                 gru_hidden: int = 128, encoder_hidden_columns: tuple[int, ...] = (), code_per: int = 1) -> None:
         super().__init__()
         self.dims = dims
         self.spec = model
+        self.code_per = code_per    # windows whose pooled posterior makes one code (episode_code)
         obs_norm = Normalizer(obs_mean, obs_std)
         act_norm = Normalizer(act_mean, act_std)
         self.policy = Policy(dims, obs_norm, act_norm, log_std_init=log_std_init, log_std_min=log_std_min,

@@ -5,16 +5,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.expert_arrays import ExpertArrays
+from common.expert_arrays import CODE_WINDOWS, ExpertArrays, code_features
 
 
 class ExpertSampler:
     """Random draws from :class:`ExpertArrays` with a generator of its own."""
 
-    def __init__(self, arrays: ExpertArrays, rng: np.random.Generator, weighting: str = "windows") -> None:
+    def __init__(self, arrays: ExpertArrays, rng: np.random.Generator, weighting: str = "windows",
+                 episode_code: str = "window") -> None:
         if weighting not in ("windows", "trajectories"):
             raise ValueError(f"weighting={weighting!r}: expected 'windows' or 'trajectories'")
+        if episode_code not in CODE_WINDOWS:
+            raise ValueError(f"episode_code={episode_code!r}: expected one of {sorted(CODE_WINDOWS)}")
         self.x = arrays
+        self.code_per = CODE_WINDOWS[episode_code]
         self.rng = rng
         self.by_trajectory = weighting == "trajectories"
         self._lengths = np.diff(arrays.step_offsets)
@@ -35,6 +39,12 @@ class ExpertSampler:
         idx = self.x.checked_window_index(idx)
         rows = self._first_row[idx][:, None] + self._steps[None, :]
         return self._joined[rows].reshape(len(idx), self.x.window_dim)
+
+    def code_features(self, idx: np.ndarray) -> np.ndarray:
+        """The encoder's input for the code of each window ``idx``: its features (n, window_dim)
+        under ``episode_code = "window"``, or those of its demonstration's address windows
+        (n, 8, window_dim) under ``"demonstration"``."""
+        return code_features(self.x, idx, self.code_per, self.window_features)
 
     def windows(self, n: int) -> np.ndarray:
         """n window indices, uniform over all windows (weighting 'windows'), or a trajectory

@@ -10,7 +10,7 @@ import torch
 
 from common.config import ConfigError, TrainConfig, parse_columns
 from common.envs import KinematicSpec
-from common.expert_arrays import ExpertArrays, episode_constant_columns
+from common.expert_arrays import CODE_WINDOWS, ExpertArrays, episode_constant_columns
 from common.models import model_spec
 from learner.algo.adversarial import make_disc_objective
 from learner.algo.averaging import WeightAverage
@@ -26,7 +26,8 @@ def build_nets(cfg: TrainConfig, spec: KinematicSpec, expert: ExpertArrays) -> N
                 log_std_init=cfg.log_std_init, log_std_min=cfg.log_std_min, policy_components=cfg.policy_components,
                 policy_pick=cfg.eval_component,
                 disc_kind=cfg.discriminator, vail_dim=cfg.vail_dim, model=model_spec(cfg.model),
-                gru_hidden=cfg.gru_hidden, encoder_hidden_columns=encoder_hidden_columns(cfg, expert))
+                gru_hidden=cfg.gru_hidden, encoder_hidden_columns=encoder_hidden_columns(cfg, expert),
+                code_per=CODE_WINDOWS[cfg.episode_code])
 
 
 def encoder_hidden_columns(cfg: TrainConfig, expert: ExpertArrays) -> tuple[int, ...]:
@@ -73,7 +74,7 @@ class LearnerState:
             self.optimizers[name] = torch.optim.Adam(self.params[name], lr=lr, fused=True)
         self.disc_objective = make_disc_objective(cfg)
         self.rng = np.random.default_rng([cfg.seed, 7])
-        self.sampler = ExpertSampler(expert, self.rng, cfg.window_weighting)
+        self.sampler = ExpertSampler(expert, self.rng, cfg.window_weighting, cfg.episode_code)
         self.gen = torch.Generator().manual_seed(cfg.seed + 11)
         self.version = 0            # policy version = number of updates applied
         self.skipped_steps = 0      # gradient steps refused for a non-finite loss or gradient
@@ -88,9 +89,10 @@ class LearnerState:
     def actor_weights(self) -> dict[str, np.ndarray]:
         return self.nets.actor_weights()
 
-    def windows(self, idx: np.ndarray) -> torch.Tensor:
-        """The expert windows ``idx`` as the encoder's input rows."""
-        return torch.from_numpy(self.sampler.window_features(idx))
+    def code_windows(self, idx: np.ndarray) -> torch.Tensor:
+        """The encoder's input for the codes of expert windows ``idx`` (see
+        :meth:`ExpertSampler.code_features`)."""
+        return torch.from_numpy(self.sampler.code_features(idx))
 
     def advance_version(self) -> None:
         """One update applied: the policy version counts it and the weight average takes it in."""

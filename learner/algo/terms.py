@@ -67,7 +67,9 @@ class JointTerm(Protocol):
 class CvaeTerm:
     """lambda_1 * (NLL + beta_kl * KL): z ~ q(z | window) reparameterized, NLL of ``vae_steps``
     (s, a) steps drawn from the WHOLE trajectory the window was cut from (the paper's L_vae,
-    negated), KL of q against N(0, I)."""
+    negated), KL of q against N(0, I). Under ``episode_code = "demonstration"`` q is the pooled
+    posterior of the window's whole demonstration (its address windows), so the code that
+    reconstructs a trajectory is the one its episodes get."""
 
     name = "cvae"
     needs_rollout = False
@@ -78,7 +80,7 @@ class CvaeTerm:
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
         idx, rows = sampler.trajectory_steps(self.windows * steps, self.steps)
-        feats = torch.from_numpy(sampler.window_features(idx)).view(steps, self.windows, -1)
+        feats = _code_features(sampler, idx, steps, self.windows)
         rows = torch.from_numpy(rows).view(steps, self.windows, self.steps)
         noise = torch.randn((steps, self.windows, self.latent), generator=gen)
         return [{"windows": feats[i], "rows": rows[i], "noise": noise[i]} for i in range(steps)]
@@ -148,7 +150,8 @@ class PosteriorTerm:
 class MmdTerm:
     """mmd_coef * MMD^2 between the aggregate posterior and the prior: the codes of ``mmd_windows``
     expert windows (their encoder means, or z ~ q(z | window) reparameterized, by ``mmd_codes``)
-    against as many samples of N(0, I). The
+    against as many samples of N(0, I) (their demonstrations' codes under ``episode_code =
+    "demonstration"``). The
     per-window KL of the cVAE term only pulls each posterior toward N(0, I) on its own; this term
     asks that the codes of all windows TOGETHER look like prior samples, so that z ~ N(0, I) lands
     where the policy was trained (the InfoVAE / WAE idea)."""
@@ -161,8 +164,7 @@ class MmdTerm:
         self.sampled = cfg.mmd_codes == "sampled"
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
-        feats = torch.from_numpy(sampler.window_features(sampler.windows(self.windows * steps)))
-        feats = feats.view(steps, self.windows, -1)
+        feats = _code_features(sampler, sampler.windows(self.windows * steps), steps, self.windows)
         noise = torch.randn((steps, 2, self.windows, self.latent), generator=gen)
         return [{"windows": feats[i], "noise": noise[i, 0], "prior": noise[i, 1]} for i in range(steps)]
 
@@ -208,7 +210,7 @@ class CorrectiveTerm:
 
     def draw(self, sampler: ExpertSampler, gen: torch.Generator, steps: int) -> list[Draw]:
         idx, rows = sampler.trajectory_steps(self.windows * steps, self.steps)
-        feats = torch.from_numpy(sampler.window_features(idx)).view(steps, self.windows, -1)
+        feats = _code_features(sampler, idx, steps, self.windows)
         rows = torch.from_numpy(rows).view(steps, self.windows, self.steps)
         noise = torch.randn((steps, self.windows, self.latent), generator=gen)
         offsets = torch.randn((steps, 2, self.windows * self.steps, self.dim), generator=gen)
@@ -295,7 +297,7 @@ class BlendTerm:
         self.calls += 1
         if (self.calls - 1) % self.REFRESH_EVERY:
             return
-        feats = torch.from_numpy(sampler.window_features(sampler.windows(self.CENTRE_WINDOWS)))
+        feats = torch.from_numpy(sampler.code_features(sampler.windows(self.CENTRE_WINDOWS)))
         with torch.no_grad():
             mu = nets.encoder(feats)[0].double().numpy()
         best = best_kmeans(mu, self.MAX_MODES, sampler.rng, restarts=2)
@@ -338,6 +340,14 @@ class BlendTerm:
         alpha = draw["alpha"][:, :, None]
         err = (between - (1.0 - alpha) * at_a - alpha * at_b).pow(2).sum(-1).mean()
         return self.weight * err, {"loss/blend": err.detach()}
+
+
+def _code_features(sampler: ExpertSampler, idx: np.ndarray, steps: int, per_step: int) -> torch.Tensor:
+    """The encoder's input for the codes of windows ``idx`` (``steps * per_step``), one group of
+    ``per_step`` per joint step: (steps, per_step, window_dim), or (steps, per_step, 8,
+    window_dim) under ``episode_code = "demonstration"``."""
+    feats = torch.from_numpy(sampler.code_features(idx))
+    return feats.view(steps, per_step, *feats.shape[1:])
 
 
 def corrective_actions(moves: torch.Tensor, rule: str, max_action: float) -> torch.Tensor:

@@ -45,7 +45,8 @@ from learner.eval import figures, scores
 from learner.eval.reference import ReferenceError, check_reference, heldout_self_precision, score_reference
 from common.demos import load_demos
 from learner.data.checkpoint import CheckpointError, load_latest
-from common.expert_arrays import ExpertArrays, build_expert_arrays, demonstration_codes, nearest_demonstration
+from common.expert_arrays import (ExpertArrays, build_expert_arrays, code_features, demonstration_codes,
+                                  nearest_demonstration)
 from learner.data.task import Task, load_task
 from learner.algo.averaging import averaged_state
 from learner.algo.state import build_nets
@@ -165,7 +166,8 @@ class _WindowCodes:
         self.net = net
 
     def __call__(self, nets: Nets, arrays: ExpertArrays, traj: np.ndarray, rng: np.random.Generator):
-        feats = torch.from_numpy(arrays.window_features(_window_choice(arrays, traj, rng)))
+        per = nets.code_per if self.net == "encoder" else 1    # episode_code: a window's or its demonstration's
+        feats = torch.from_numpy(code_features(arrays, _window_choice(arrays, traj, rng), per))
         mu, logvar = getattr(nets, self.net)(feats)
         return mu.numpy(), logvar.numpy()
 
