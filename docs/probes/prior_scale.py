@@ -13,26 +13,21 @@ _part_rng = E.part_rng
 scale = [1.0]
 
 
-class _Scaled:
-    """A generator whose first standard_normal draw (the prior codes) is multiplied by the scale."""
-
-    def __init__(self, rng):
-        self._rng, self._first = rng, True
+class _Scaled(np.random.Generator):
+    """The prior part's generator (the same stream), its first standard_normal draw (the prior
+    codes) multiplied by the scale; every later draw as it was."""
 
     def standard_normal(self, *a, **k):
-        x = self._rng.standard_normal(*a, **k)
-        if self._first:
+        x = super().standard_normal(*a, **k)
+        if getattr(self, "_first", True):
             self._first = False
             return x * scale[0]
         return x
 
-    def __getattr__(self, name):
-        return getattr(self._rng, name)
-
 
 def _patched(seed, part):
     rng = _part_rng(seed, part)
-    return _Scaled(rng) if part == "prior" else rng
+    return _Scaled(type(rng.bit_generator)(rng.bit_generator.seed_seq)) if part == "prior" else rng
 
 
 E.part_rng = _patched
