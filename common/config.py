@@ -265,8 +265,10 @@ class TrainConfig:
                            "'window' (z ~ q(z | window), the paper's), or a whole 'demonstration' (q's mean and "
                            "log-variance averaged over 8 windows spread along it). One window's code mostly says "
                            "where along its demonstration it lies, so the policy learns each mode's average "
-                           "scale and speed; a demonstration's code says which demonstration it is (an idea for "
-                           "the differences within a mode; the contrastive term still reads single windows).",
+                           "scale and speed; a demonstration's code says which demonstration it is (for data that "
+                           "varies within a mode; where a mode's demonstrations are alike, as circle's or a "
+                           "lane's, their codes spread by noise and precision falls; the contrastive term still "
+                           "reads single windows).",
                            choices=("window", "demonstration"), area="algorithm")
     encoder_constants: str = _f("keep", "What the encoder does with observation columns that are constant within every "
                                 "demonstration but differ between them (episode context the policy observes at every "
