@@ -189,6 +189,9 @@ class TrainConfig:
     # --- PPO ----------------------------------------------------------------------------
     lr: float = _f(1e-4, "Adam step size of the joint policy+encoder optimizer.",
                    lo=0, lo_open=True, hi=1, area="algorithm")
+    encoder_lr: float = _f(0.0, "Adam step size of the networks that the joint step trains besides the policy (the "
+                           "encoder; InfoGAIL's posterior), as a second parameter group of its optimizer; 0 = lr, "
+                           "one group (the paper: one step size).", lo=0, hi=1, area="algorithm")
     value_lr: float = _f(1e-4, "Adam step size of the value network.", lo=0, lo_open=True, hi=1, area="algorithm")
     lr_anneal: bool = _f(False, "Anneal lr, value_lr and disc_lr linearly to 0 over the run's iterations (the "
                          "paper: constant).", area="algorithm")

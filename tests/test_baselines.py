@@ -286,6 +286,36 @@ def test_lr_anneal_scales_every_step_size_linearly_and_only_when_asked():
     assert plain.opt_pe.param_groups[0]["lr"] == 2e-4 and plain.opt_d.param_groups[0]["lr"] == cfg2.disc_lr
 
 
+def test_encoder_lr_gives_the_encoder_its_own_step_and_the_anneal_scales_both():
+    """encoder_lr > 0: the joint optimizer holds the policy's parameters at lr and every other
+    joint parameter (the encoder's) at encoder_lr, together exactly the joint parameters; the
+    encoder moves less than at lr in the same update; the anneal scales each group
+    from its own base; 0 keeps the one group of before (InfoGAIL's posterior goes with the encoder)."""
+    cfg, task, expert, learner = _setup("ours", iterations=4, lr_anneal=True, lr=2e-4, encoder_lr=5e-5)
+    groups = learner.opt_pe.param_groups
+    assert [g["lr"] for g in groups] == [2e-4, 5e-5]
+    policy = {id(p) for p in learner.nets.policy.parameters()}
+    assert {id(p) for p in groups[0]["params"]} == policy
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in learner.nets.encoder.parameters()} - policy
+    assert sorted(id(p) for g in groups for p in g["params"]) == sorted(id(p) for p in learner.state.params["pe"])
+    _, batch = _batch(cfg, task, expert, learner)
+    _, _, _, twin = _setup("ours", iterations=4, lr_anneal=True, lr=2e-4)     # one group at 2e-4
+
+    def encoder_move(lrn):
+        before = [p.detach().clone() for p in lrn.nets.encoder.parameters()]
+        lrn.update(batch)
+        return max((p.detach() - b).abs().max().item() for p, b in zip(lrn.nets.encoder.parameters(), before))
+
+    slow, fast = encoder_move(learner), encoder_move(twin)
+    assert 0 < slow < fast / 2      # Adam's steps scale with the step size: a quarter of it here
+    learner.update(batch)           # the second update runs at 1 - 1/4 of each base
+    assert [g["lr"] for g in groups] == [pytest.approx(2e-4 * 0.75), pytest.approx(5e-5 * 0.75)]
+    _, _, _, one = _setup("ours", iterations=4, lr=2e-4)
+    assert len(one.opt_pe.param_groups) == 1
+    _, _, _, info = _setup("infogail", iterations=4, lr=2e-4, encoder_lr=1e-5)
+    assert {id(p) for p in info.opt_pe.param_groups[1]["params"]} >= {id(p) for p in info.nets.posterior.parameters()}
+
+
 def test_weight_average_follows_a_naive_ema_and_eval_loads_it(tmp_path):
     """average_decay d: after each update every policy and encoder parameter's average is
     d * avg + (1 - d) * current (a naive loop over copies reproduces it); the value net and the

@@ -176,8 +176,9 @@ class AdversarialTrainer:
             return 1.0      # the optimizers keep the step sizes they were built with
         frac = max(0.0, 1.0 - self.state.version / cfg.iterations)
         opts = self.state.optimizers
-        for opt, base in ((opts["pe"], cfg.lr), (opts["v"], cfg.value_lr), (opts["d"], cfg.disc_lr)):
-            for group in opt.param_groups:
+        bases = {"pe": (cfg.lr, cfg.encoder_lr), "v": (cfg.value_lr,), "d": (cfg.disc_lr,)}
+        for name, opt_bases in bases.items():     # pe's second group (encoder_lr > 0): the encoder's own step
+            for group, base in zip(opts[name].param_groups, opt_bases):
                 group["lr"] = base * frac
         return frac
 

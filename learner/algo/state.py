@@ -71,7 +71,7 @@ class LearnerState:
         for name in OPTIMIZERS[self.model.trainer]:
             names, lr = groups[name]
             self.params[name] = _params(self.nets, names)
-            self.optimizers[name] = torch.optim.Adam(self.params[name], lr=lr, fused=True)
+            self.optimizers[name] = torch.optim.Adam(self._groups(name, names, lr), lr=lr, fused=True)
         self.disc_objective = make_disc_objective(cfg)
         self.rng = np.random.default_rng([cfg.seed, 7])
         self.sampler = ExpertSampler(expert, self.rng, cfg.window_weighting, cfg.episode_code)
@@ -81,6 +81,17 @@ class LearnerState:
         self.expert_states = torch.from_numpy(expert.states)
         self.expert_actions = torch.from_numpy(expert.actions)
         self.average = WeightAverage(self.nets, decay=cfg.average_decay) if cfg.average_decay > 0 else None
+
+    def _groups(self, name: str, names: Sequence[str], lr: float) -> list:
+        """The parameter groups of optimizer ``name``: one, but for ``pe`` with ``encoder_lr`` > 0,
+        where the networks besides the policy take a group of their own at that step size."""
+        others = [n for n in names if n != "policy"]
+        if name != "pe" or self.cfg.encoder_lr == 0 or not others or "policy" not in names:
+            return [{"params": self.params[name]}]
+        policy = _params(self.nets, ("policy",))
+        mine = {id(p) for p in policy}
+        return [{"params": policy, "lr": lr},
+                {"params": [p for p in self.params[name] if id(p) not in mine], "lr": self.cfg.encoder_lr}]
 
     @property
     def beta(self) -> float:
