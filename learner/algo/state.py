@@ -85,8 +85,7 @@ class LearnerState:
     def _groups(self, name: str, names: Sequence[str], lr: float) -> list:
         """The parameter groups of optimizer ``name``: one, but for ``pe`` with ``encoder_lr`` > 0,
         where the networks besides the policy take a group of their own at that step size."""
-        others = [n for n in names if n != "policy"]
-        if name != "pe" or self.cfg.encoder_lr == 0 or not others or "policy" not in names:
+        if name != "pe" or self.cfg.encoder_lr == 0 or "policy" not in names or set(names) == {"policy"}:
             return [{"params": self.params[name]}]
         policy = _params(self.nets, ("policy",))
         mine = {id(p) for p in policy}
